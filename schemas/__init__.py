@@ -1,0 +1,1 @@
+"""Message schemas and key expressions: the one definition of every stream."""
