@@ -1,0 +1,95 @@
+"""Key expressions of every stream, defined once, and the message type each one carries.
+
+A key with a ``{name}`` part is a family (one key per bus, antenna or service): build it with ``.key(...)``,
+subscribe to all of it with ``.pattern`` (``*`` in that chunk). ``type_for(key)`` resolves a concrete key to
+its message type, which is how recordings and ``fsd echo`` decode what they see.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from schemas import messages as m
+from schemas.codec import Message
+
+ROOT = "fsd"
+
+
+@dataclass(frozen=True, slots=True)
+class Stream:
+    template: str
+    type: type[Message]
+    doc: str = ""
+
+    @property
+    def pattern(self) -> str:
+        """Zenoh key expression matching every key of the family."""
+        return "/".join("*" if c.startswith("{") else c for c in self.template.split("/"))
+
+    def key(self, *args: object, **kwargs: object) -> str:
+        """The concrete key, e.g. RAW_CAN.key(bus="vehicle") -> fsd/raw/can/vehicle."""
+        if args:
+            names = [c[1:-1] for c in self.template.split("/") if c.startswith("{")]
+            kwargs = dict(zip(names, args, strict=True)) | kwargs
+        k = self.template.format(**kwargs)
+        if any(not c or "*" in c or "$" in c or "?" in c or "#" in c for c in k.split("/")):
+            raise ValueError(f"invalid key chunk in {k!r}")
+        return k
+
+    def matches(self, key: str) -> bool:
+        t, k = self.template.split("/"), key.split("/")
+        return len(t) == len(k) and all(a == b or (a.startswith("{") and b) for a, b in zip(t, k, strict=True))
+
+
+RAW_CAN = Stream("fsd/raw/can/{bus}", m.CanFrame, "every CAN frame of a bus as received")
+RAW_VN300 = Stream("fsd/raw/vn300", m.RawPacket, "VN-300 serial/UDP bytes as read")
+RAW_OUSTER_LIDAR = Stream("fsd/raw/ouster/lidar", m.RawPacket, "Ouster lidar UDP packets")
+RAW_OUSTER_IMU = Stream("fsd/raw/ouster/imu", m.RawPacket, "Ouster IMU UDP packets")
+RAW_OUSTER_META = Stream("fsd/raw/ouster/metadata", m.SensorMetadata, "Ouster sensor metadata JSON")
+
+WHEELS = Stream("fsd/sensor/wheels", m.WheelSpeeds)
+STEERING = Stream("fsd/sensor/steering", m.SteeringAngle)
+BRAKES = Stream("fsd/sensor/brakes", m.BrakePressure)
+CORREVIT = Stream("fsd/sensor/correvit", m.OpticalVelocity)
+GNSS_TIME = Stream("fsd/time/gnss", m.GnssTime)
+IMU = Stream("fsd/sensor/imu", m.Imu, "VN-300 IMU")
+GNSS_FIX = Stream("fsd/sensor/gnss/{antenna}", m.GnssFix, "raw fix per antenna (1, 2)")
+ENU_REF = Stream("fsd/ref/enu", m.EnuReference, "p_ref, the enu origin")
+HEADING = Stream("fsd/sensor/heading", m.Heading, "dual-antenna heading")
+INS = Stream("fsd/sensor/ins", m.InsSolution, "the VN-300's own INS solution")
+LIDAR_POINTS = Stream("fsd/sensor/lidar/points", m.PointCloud, "full sweep, sensor frame")
+LIDAR_IMU = Stream("fsd/sensor/lidar/imu", m.Imu, "the Ouster's IMU")
+
+CONES = Stream("fsd/perception/cones", m.Cones)
+LIDAR_ODOMETRY = Stream("fsd/perception/lidar/odometry", m.LidarOdometry)
+LIDAR_OBSTACLES = Stream("fsd/perception/lidar/points", m.PointCloud, "non-ground points, decimated for viewers")
+
+STATE = Stream("fsd/state", m.VehicleState)
+SLAM_MAP = Stream("fsd/slam/map", m.ConeMap)
+SLAM_POSE = Stream("fsd/slam/pose", m.Pose2D)
+
+TRUTH_STATE = Stream("fsd/truth/state", m.TruthState)
+TRUTH_CONES = Stream("fsd/truth/cones", m.ConeMap)
+
+HEALTH = Stream("fsd/health/{service}", m.Health)
+CAN_COMMAND = Stream("fsd/cmd/can/{bus}", m.CanCommand, "frames to send; allow-listed by the gateway")
+
+# Liveliness tokens (not messages): one per running service.
+ALIVE = "fsd/alive/{service}"
+ALIVE_PATTERN = "fsd/alive/*"
+EVERYTHING = "fsd/**"
+
+STREAMS: tuple[Stream, ...] = tuple(v for v in list(globals().values()) if isinstance(v, Stream))
+
+
+def stream_for(key: str) -> Stream | None:
+    """The stream a concrete key belongs to, or None for a key outside the schema."""
+    for s in STREAMS:
+        if s.matches(key):
+            return s
+    return None
+
+
+def type_for(key: str) -> type[Message] | None:
+    s = stream_for(key)
+    return s.type if s else None

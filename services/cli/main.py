@@ -1,0 +1,41 @@
+"""The `fsd` command line: one program, one verb per task (see README, "CLI reference")."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from services.cli import service_cmds, transport_cmds
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="fsd",
+        description="Sensor fusion for a Formula Student Driverless car: drivers, EKF, LiDAR, SLAM on Zenoh.",
+    )
+    sub = ap.add_subparsers(dest="verb", metavar="VERB")
+    sub.required = True
+    service_cmds.register(sub)
+    transport_cmds.register(sub)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except BrokenPipeError:
+        return 0
+    except Exception as e:
+        from services.runtime.carconfig import ConfigError
+
+        if isinstance(e, (ConfigError, FileNotFoundError)):
+            print(f"fsd: {e}", file=sys.stderr)
+            return 2
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,82 @@
+"""CLI verbs that run services: up (supervisor), service (one service), process (a core over a recording)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+from services import registry
+from services.runtime import carconfig, zsession
+
+
+def cmd_service(args: argparse.Namespace) -> int:
+    from services.runtime.node import Node
+
+    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.name} %(levelname)s %(message)s")
+    config = carconfig.load(args.config)
+    core, sources = registry.build(args.name, config)
+    session = zsession.open_client(args.connect)
+    node = Node(core, session, sources=sources, name=args.name, block=args.block)
+    node.run_forever()
+    session.close()
+    return 0
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from services.runtime.supervisor import Supervisor
+
+    names = args.services or list(registry.DEFAULT_UP)
+    unknown = [n for n in names if n not in registry.BUILDERS]
+    if unknown:
+        print(f"unknown service(s) {unknown}; known: {registry.names()}", file=sys.stderr)
+        return 2
+    endpoint = zsession.endpoints(args.connect)[0]
+    sup = Supervisor(names, endpoint=endpoint, start_router=not args.no_router, config_path=args.config,
+                     log_dir=args.log_dir, status_file=args.status_file, router_config=args.router_config)
+    return sup.run(show_table=not args.quiet, duration_s=args.duration)
+
+
+def cmd_process(args: argparse.Namespace) -> int:
+    from services.recorder.mcap_io import McapSink, read_records
+    from services.runtime.harness import drive
+
+    config = carconfig.load(args.config)
+    core, _ = registry.build(args.service, config)
+    n = 0
+    with McapSink(args.output, compression=args.compression) as sink:
+        for rec in drive(core, read_records(args.file)):
+            sink.write(rec)
+            n += 1
+    print(json.dumps({"service": args.service, "outputs": n, "counts": dict(core.counts)}))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("up", help="start a Zenoh router and services, each its own process, supervised")
+    p.add_argument("services", nargs="*", help=f"services to start (default: {' '.join(registry.DEFAULT_UP)})")
+    p.add_argument("--connect", help="router endpoint to listen on / connect to")
+    p.add_argument("--no-router", action="store_true", help="use an existing router")
+    p.add_argument("--router-config", help="json5 router config (auth, ACL)")
+    p.add_argument("--config", help="car config TOML (default deploy/car.toml)")
+    p.add_argument("--log-dir", help="write each process's output to DIR/NAME.log")
+    p.add_argument("--status-file", help="write the status table as JSON every poll")
+    p.add_argument("--duration", type=float, help="stop everything after this many seconds")
+    p.add_argument("--quiet", action="store_true", help="no status table")
+    p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser("service", help="run one service in the foreground (as a container does)")
+    p.add_argument("name", choices=registry.names())
+    p.add_argument("--connect")
+    p.add_argument("--config")
+    p.add_argument("--block", action="store_true", help="blocking congestion control (lossless, may stall)")
+    p.set_defaults(func=cmd_service)
+
+    p = sub.add_parser("process", help="drive a service's core over a recording, offline, as fast as possible")
+    p.add_argument("service", choices=registry.names())
+    p.add_argument("file")
+    p.add_argument("-o", "--output", required=True)
+    p.add_argument("--config")
+    p.add_argument("--compression", default="zstd", choices=["none", "lz4", "zstd"])
+    p.set_defaults(func=cmd_process)

@@ -1,0 +1,48 @@
+"""Offline driver of a core: a recording in stamp order in, the core's outputs out. No Zenoh, no clock.
+
+Inputs are ordered by (stamp, position in the file), so the same recording always gives the same order;
+outputs get per-key seq numbers from a fresh SeqStamper and log_time = the input's log_time, so that the
+output file is byte-identical between runs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Iterator
+
+from schemas import SchemaError, decode, encode
+from services.recorder.mcap_io import Record
+from services.runtime.core import Output, SeqStamper, ServiceCore
+
+
+def ordered_inputs(core: ServiceCore, records: Iterable[Record]) -> list[Record]:
+    wanted = [r for r in records if core.handler_for(r.key) is not None]
+    return sorted(wanted, key=lambda r: r.stamp)  # sort is stable: ties keep file order
+
+
+def drive(
+    core: ServiceCore,
+    records: Iterable[Record],
+    on_output: Callable[[str, object], None] | None = None,
+) -> Iterator[Record]:
+    """Feed the core; yield its outputs as Records (payload encoded)."""
+    seq = SeqStamper()
+
+    def emit(outputs: Iterable[Output], log_time: int) -> Iterator[Record]:
+        for key, msg in outputs:
+            seq.stamp(key, msg)
+            if on_output:
+                on_output(key, msg)
+            yield Record(key, encode(msg, key), msg.header.stamp, log_time, msg.header.seq)
+
+    last_log = 0
+    for rec in ordered_inputs(core, records):
+        try:
+            msg = decode(rec.key, rec.payload)
+        except SchemaError as e:
+            core.counts["undecodable"] += 1
+            core.last_error = str(e)
+            continue
+        core.counts["received"] += 1
+        last_log = rec.log_time
+        yield from emit(core.handle(rec.key, msg), rec.log_time)
+    yield from emit(core.close(), last_log)

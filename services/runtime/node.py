@@ -1,0 +1,196 @@
+"""The thin node shell: Zenoh in and out, health, liveliness, signals. All logic lives in the core.
+
+Zenoh callbacks only enqueue (key, payload, receive time); one worker thread decodes, calls the core in arrival
+order, and publishes what it returns. Sources (hardware readers of driver services) run in their own threads
+and hand raw messages to the same queue, which are also published on their raw key.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable, Sequence
+
+import zenoh
+
+from schemas import Message, SchemaError, decode, encode, keys
+from schemas.messages import Health
+from services.runtime.core import GapCounter, SeqStamper, ServiceCore
+from services.runtime.health import HealthPublisher, make_health
+from services.runtime.stats import LatencyWindow, RateMeter
+
+log = logging.getLogger("fsd.node")
+
+Emit = Callable[[str, Message], None]
+Source = Callable[[Emit, threading.Event], None]
+_STOP = object()
+
+
+class Node:
+    """Runs one core on a Zenoh session until stop() (or SIGINT/SIGTERM with install_signals)."""
+
+    def __init__(
+        self,
+        core: ServiceCore,
+        session: zenoh.Session,
+        sources: Sequence[Source] = (),
+        name: str | None = None,
+        health_period_s: float = 1.0,
+        block: bool = False,
+    ) -> None:
+        self.core = core
+        self.name = name or core.name
+        self.session = session
+        self.sources = list(sources)
+        self.health_period_s = health_period_s
+        self.congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        self.stop_event = threading.Event()
+        self._q: queue.Queue = queue.Queue(maxsize=100_000)
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._seq = SeqStamper()
+        self._gaps = GapCounter()
+        self._in = RateMeter()
+        self._out = RateMeter()
+        self._lat = LatencyWindow()
+        self._last_stamp: dict[str, int] = {}
+        self._started = time.monotonic()
+        self._threads: list[threading.Thread] = []
+        self._subs: list[zenoh.Subscriber] = []
+        self._token: zenoh.LivelinessToken | None = None
+
+    # --- plumbing -------------------------------------------------------------------------------------------
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(key, congestion_control=self.congestion)
+            self._pubs[key] = pub
+        return pub
+
+    def publish(self, key: str, msg: Message) -> None:
+        self._seq.stamp(key, msg)
+        try:
+            payload = encode(msg, key)
+        except SchemaError as e:  # a core produced an invalid message: count it, keep running
+            self.core.counts["invalid_output"] += 1
+            self.core.last_error = str(e)
+            return
+        self._publisher(key).put(payload)
+        self._out.tick(key)
+        self.core.counts["published"] += 1
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            self._q.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic_ns()))
+        except queue.Full:
+            self.core.counts["dropped_queue_full"] += 1
+
+    def _emit_source(self, key: str, msg: Message) -> None:
+        """Called by source threads: publish the raw message and queue it for the core."""
+        t = time.monotonic_ns()
+        self._q.put((key, msg, t))
+
+    def _worker(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is _STOP:
+                return
+            key, payload, t_recv = item
+            self._in.tick(key)
+            if isinstance(payload, Message):
+                msg = payload
+                self.publish(key, msg)
+            else:
+                try:
+                    msg = decode(key, payload)
+                except SchemaError as e:
+                    self.core.counts["undecodable"] += 1
+                    self.core.last_error = str(e)
+                    continue
+                self._gaps.see(key, msg.header.seq)
+            self.core.counts["received"] += 1
+            last = self._last_stamp.get(key)
+            if last is not None and msg.header.stamp < last:
+                self.core.counts["late"] += 1
+            self._last_stamp[key] = max(msg.header.stamp, last or 0)
+            try:
+                outputs = self.core.handle(key, msg)
+            except Exception as e:  # a bug in a core must not kill the service; it is counted and logged
+                self.core.counts["handler_errors"] += 1
+                self.core.last_error = f"{type(e).__name__}: {e}"
+                log.exception("handler failed on %s", key)
+                continue
+            for okey, omsg in outputs:
+                self.publish(okey, omsg)
+            if outputs:
+                self._lat.add((time.monotonic_ns() - t_recv) / 1e9)
+
+    def health(self) -> Health:
+        p50, p99 = self._lat.percentiles_ms()
+        counts = dict(self.core.counts)
+        counts["seq_gaps"] = self._gaps.gaps
+        counts["seq_repeats"] = self._gaps.repeats
+        return make_health(
+            self.name,
+            self._started,
+            in_rates=self._in.rates(),
+            out_rates=self._out.rates(),
+            counts=counts,
+            latency_p50_ms=p50,
+            latency_p99_ms=p99,
+            last_error=self.core.last_error[:1024],
+            details=self.core.details(),
+        )
+
+    # --- lifecycle ------------------------------------------------------------------------------------------
+    def start(self) -> None:
+        self._token = self.session.liveliness().declare_token(keys.ALIVE.format(service=self.name))
+        for pattern in self.core.inputs():
+            self._subs.append(self.session.declare_subscriber(pattern, self._on_sample))
+        self._threads.append(threading.Thread(target=self._worker, name=f"{self.name}-core", daemon=True))
+        self._threads.append(
+            HealthPublisher(self.session, self.name, self.health, self.stop_event, self.health_period_s)
+        )
+        for i, src in enumerate(self.sources):
+            self._threads.append(
+                threading.Thread(target=src, args=(self._emit_source, self.stop_event), name=f"src{i}", daemon=True)
+            )
+        for t in self._threads:
+            t.start()
+        log.info("%s up: inputs %s", self.name, self.core.inputs())
+
+    def stop(self, timeout_s: float = 1.5) -> None:
+        self.stop_event.set()
+        for s in self._subs:
+            s.undeclare()
+        self._subs.clear()
+        self._q.put(_STOP)
+        deadline = time.monotonic() + timeout_s
+        for t in self._threads:
+            t.join(max(0.0, deadline - time.monotonic()))
+        try:
+            for okey, omsg in self.core.close():
+                self.publish(okey, omsg)
+        except Exception:
+            log.exception("close failed")
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+
+    def run_forever(self) -> None:
+        """Start, wait for SIGINT/SIGTERM, stop: the process exits within 2 s of the signal."""
+        install_stop_signals(self.stop_event)
+        self.start()
+        while not self.stop_event.wait(0.2):
+            pass
+        self.stop()
+
+
+def install_stop_signals(event: threading.Event) -> None:
+    def handler(signum: int, _frame: object) -> None:
+        event.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)

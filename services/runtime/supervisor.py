@@ -1,0 +1,247 @@
+"""`fsd up`: a Zenoh router on loopback and each service as its own OS process, restarted when it dies.
+
+Children run in their own process group with PR_SET_PDEATHSIG, so even a SIGKILLed supervisor leaves no
+orphan; on SIGINT/SIGTERM every child gets SIGTERM, then SIGKILL after a grace period. The status table is
+built from the services' health messages (rates, errors) and the supervisor's own process bookkeeping.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TextIO
+
+from schemas import SchemaError, decode, keys
+from schemas.messages import Health
+from services.runtime import zsession
+
+BACKOFF_S = (0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
+STABLE_S = 30.0  # a child up this long has its backoff reset
+GRACE_S = 1.5
+
+
+def _pdeathsig() -> None:
+    """In the child: die with SIGTERM when the supervisor dies (Linux)."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    started_at: float = 0.0
+    next_start: float = 0.0
+    last_exit: int | None = None
+    health: Health | None = None
+    health_at: float = 0.0
+    log_path: Path | None = None
+    backoff_i: int = field(default=0)
+
+    @property
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+
+class Supervisor:
+    def __init__(
+        self,
+        services: Sequence[str],
+        endpoint: str = zsession.DEFAULT_ENDPOINT,
+        start_router: bool = True,
+        config_path: str | None = None,
+        log_dir: str | os.PathLike | None = None,
+        status_file: str | os.PathLike | None = None,
+        extra: Sequence[tuple[str, list[str]]] = (),
+        router_config: str | None = None,
+    ) -> None:
+        self.endpoint = endpoint
+        self.env = dict(os.environ, **{zsession.ENV_CONNECT: endpoint, "PYTHONUNBUFFERED": "1"})
+        if config_path:
+            self.env["FSD_CAR_CONFIG"] = str(config_path)
+        py = sys.executable
+        self.children: list[Child] = []
+        if start_router:
+            argv = [py, "-m", "services.runtime.router", "--listen", endpoint]
+            if router_config:
+                argv += ["--config", router_config]
+            self.children.append(Child("router", argv))
+        for name in services:
+            self.children.append(Child(name, [py, "-m", "services.cli.main", "service", name]))
+        for name, argv in extra:
+            self.children.append(Child(name, argv))
+        self.log_dir = Path(log_dir) if log_dir else None
+        self.status_file = Path(status_file) if status_file else None
+        self.stop_event = threading.Event()
+        self._session = None
+        self._lock = threading.Lock()
+
+    # --- processes ------------------------------------------------------------------------------------------
+    def _spawn(self, c: Child) -> None:
+        out: int | TextIO = subprocess.DEVNULL
+        if self.log_dir:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            c.log_path = self.log_dir / f"{c.name}.log"
+            out = open(c.log_path, "a")  # noqa: SIM115 - handed to the child
+        c.proc = subprocess.Popen(
+            c.argv, env=self.env, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            start_new_session=True, preexec_fn=_pdeathsig,
+        )
+        if not isinstance(out, int):
+            out.close()
+        c.started_at = time.monotonic()
+
+    def _check(self, c: Child, now: float) -> None:
+        if c.proc is None:
+            if now >= c.next_start:
+                self._spawn(c)
+            return
+        code = c.proc.poll()
+        if code is None:
+            if c.backoff_i and now - c.started_at > STABLE_S:
+                c.backoff_i = 0
+            return
+        # died: schedule a restart with backoff
+        c.last_exit = code
+        c.proc = None
+        c.restarts += 1
+        c.next_start = now + BACKOFF_S[min(c.backoff_i, len(BACKOFF_S) - 1)]
+        c.backoff_i += 1
+        print(f"[fsd up] {c.name} exited with {code}; restart #{c.restarts} in "
+              f"{c.next_start - now:.1f} s", file=sys.stderr, flush=True)
+
+    def _on_health(self, sample: object) -> None:
+        key = str(sample.key_expr)  # type: ignore[attr-defined]
+        try:
+            h = decode(key, sample.payload.to_bytes())  # type: ignore[attr-defined]
+        except SchemaError:
+            return
+        if not isinstance(h, Health):
+            return
+        with self._lock:
+            for c in self.children:
+                if c.name == h.service:
+                    c.health, c.health_at = h, time.monotonic()
+
+    # --- status ---------------------------------------------------------------------------------------------
+    def status(self) -> list[dict]:
+        now = time.monotonic()
+        rows = []
+        with self._lock:
+            for c in self.children:
+                h = c.health if c.health and now - c.health_at < 3.0 else None
+                rows.append({
+                    "service": c.name,
+                    "alive": c.alive,
+                    "pid": c.proc.pid if c.alive and c.proc else None,
+                    "restarts": c.restarts,
+                    "last_exit": c.last_exit,
+                    "uptime_s": round(now - c.started_at, 1) if c.alive else 0.0,
+                    "in_hz": round(sum(h.in_rates.values()), 1) if h else None,
+                    "out_hz": round(sum(h.out_rates.values()), 1) if h else None,
+                    "errors": int(h.counts.get("rejected", 0) + h.counts.get("undecodable", 0)
+                                  + h.counts.get("handler_errors", 0)) if h else None,
+                    "last_error": h.last_error if h else "",
+                })
+        return rows
+
+    @staticmethod
+    def format_table(rows: list[dict]) -> str:
+        head = (f"{'service':<12}{'alive':<7}{'pid':>8}{'restarts':>10}{'in Hz':>10}{'out Hz':>10}{'errors':>8}"
+                "  last error")
+        lines = [head, "-" * len(head)]
+        for r in rows:
+            def fmt(v: object) -> str:
+                return "-" if v is None else str(v)
+            lines.append(
+                f"{r['service']:<12}{'yes' if r['alive'] else 'NO':<7}{fmt(r['pid']):>8}{r['restarts']:>10}"
+                f"{fmt(r['in_hz']):>10}{fmt(r['out_hz']):>10}{fmt(r['errors']):>8}  {r['last_error'][:40]}"
+            )
+        return "\n".join(lines)
+
+    def _write_status(self) -> None:
+        if self.status_file:
+            tmp = self.status_file.with_suffix(".tmp")
+            tmp.write_text(json.dumps({"time": time.time(), "services": self.status()}))
+            tmp.replace(self.status_file)
+
+    # --- lifecycle ------------------------------------------------------------------------------------------
+    def start(self) -> None:
+        now = time.monotonic()
+        for c in self.children:
+            self._check(c, now)
+        try:
+            self._session = zsession.open_client(self.endpoint)
+            self._session.declare_subscriber(keys.HEALTH.pattern, self._on_health)
+        except Exception as e:  # the table then shows process state only
+            print(f"[fsd up] no health subscription: {e}", file=sys.stderr)
+
+    def poll(self) -> None:
+        now = time.monotonic()
+        for c in self.children:
+            self._check(c, now)
+        self._write_status()
+
+    def run(self, show_table: bool = True, duration_s: float | None = None, table_period_s: float = 1.0) -> int:
+        from services.runtime.node import install_stop_signals
+
+        install_stop_signals(self.stop_event)
+        self.start()
+        t_end = time.monotonic() + duration_s if duration_s else None
+        next_table = 0.0
+        tty = sys.stdout.isatty()
+        try:
+            while not self.stop_event.wait(0.1):
+                self.poll()
+                now = time.monotonic()
+                if show_table and now >= next_table:
+                    table = self.format_table(self.status())
+                    print(("\x1b[H\x1b[2J" if tty else "") + table + ("" if tty else "\n"), flush=True)
+                    next_table = now + (table_period_s if tty else 5 * table_period_s)
+                if t_end and now >= t_end:
+                    break
+        finally:
+            self.shutdown()
+        return 0
+
+    def shutdown(self) -> None:
+        if self._session is not None:
+            try:
+                self._session.close()
+            except Exception:
+                pass
+            self._session = None
+        # services first, router last, so services can say goodbye
+        order = [c for c in self.children if c.name != "router"] + [c for c in self.children if c.name == "router"]
+        for c in order:
+            if c.alive and c.proc:
+                try:
+                    os.killpg(c.proc.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + GRACE_S
+        for c in order:
+            if c.proc is None:
+                continue
+            try:
+                c.proc.wait(max(0.05, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(c.proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                c.proc.wait(2.0)
+        self._write_status()
