@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from services.cli import service_cmds, transport_cmds
+from services.cli import bench_cmds, service_cmds, transport_cmds
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -17,6 +17,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     service_cmds.register(sub)
     transport_cmds.register(sub)
+    bench_cmds.register(sub)
     return ap
 
 

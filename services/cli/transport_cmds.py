@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import statistics
 import sys
@@ -152,7 +153,7 @@ def cmd_hz(args: argparse.Namespace) -> int:
         if len(window) < 2:
             print(f"{args.key}: no messages", flush=True)
             return
-        dts = [(b - a) / 1e9 for a, b in zip(window, window[1:], strict=False)]
+        dts = [(b - a) / 1e9 for a, b in itertools.pairwise(window)]
         mean = statistics.fmean(dts)
         print(f"{args.key}: rate {1 / mean:.2f} Hz  min {min(dts) * 1e3:.2f} ms  max {max(dts) * 1e3:.2f} ms  "
               f"std {statistics.pstdev(dts) * 1e3:.2f} ms  window {len(window)}", flush=True)
