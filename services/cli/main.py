@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from services.cli import bench_cmds, service_cmds, transport_cmds
+from services.cli import bench_cmds, run_cmd, service_cmds, transport_cmds
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -15,6 +15,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = ap.add_subparsers(dest="verb", metavar="VERB")
     sub.required = True
+    run_cmd.register(sub)
     service_cmds.register(sub)
     transport_cmds.register(sub)
     bench_cmds.register(sub)
