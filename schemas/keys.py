@@ -70,6 +70,7 @@ SLAM_POSE = Stream("fsd/slam/pose", m.Pose2D)
 
 TRUTH_STATE = Stream("fsd/truth/state", m.TruthState)
 TRUTH_CONES = Stream("fsd/truth/cones", m.ConeMap)
+TRUTH_ORIGIN = Stream("fsd/truth/origin", m.EnuReference, "geodetic origin of the simulator's world frame")
 
 HEALTH = Stream("fsd/health/{service}", m.Health)
 CAN_COMMAND = Stream("fsd/cmd/can/{bus}", m.CanCommand, "frames to send; allow-listed by the gateway")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from services.cli import bench_cmds, run_cmd, service_cmds, transport_cmds
+from services.cli import bench_cmds, decode_cmds, run_cmd, service_cmds, transport_cmds
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -19,6 +19,7 @@ def build_parser() -> argparse.ArgumentParser:
     service_cmds.register(sub)
     transport_cmds.register(sub)
     bench_cmds.register(sub)
+    decode_cmds.register(sub)
     return ap
 
 
