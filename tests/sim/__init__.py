@@ -1,0 +1,1 @@
+"""Simulator tracks, vehicle dynamics, driver and scenarios."""
