@@ -5,6 +5,7 @@ Errors name the key and the problem: ``ConfigError("mounting.gnss1.cad_xyz", "ex
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import tomllib
@@ -16,6 +17,7 @@ import numpy as np
 
 DEFAULT_PATH = Path(__file__).resolve().parents[2] / "deploy" / "car.toml"
 ENV_CONFIG = "FSD_CAR_CONFIG"
+ENV_OVERRIDES = "FSD_CONFIG_OVERRIDES"  # JSON object of dotted keys -> values, applied after the file
 MOUNTINGS = ("imu", "gnss1", "gnss2", "correvit", "lidar")
 # CAD axes expressed in body axes: x rearwards -> -x, y right -> -y, z up -> z.
 CAD_TO_BODY = np.diag([-1.0, -1.0, 1.0])
@@ -183,7 +185,10 @@ def _walk(d: dict[str, Any], prefix: str = ""):
 
 
 def load(path: str | os.PathLike | None = None, overrides: dict[str, Any] | None = None) -> CarConfig:
-    """Load the car config (argument, $FSD_CAR_CONFIG, or deploy/car.toml); overrides are dotted keys."""
+    """Load the car config (argument, $FSD_CAR_CONFIG, or deploy/car.toml); overrides are dotted keys.
+
+    $FSD_CONFIG_OVERRIDES (JSON) adds overrides; `fsd run` uses it to hand its children run-specific ports and
+    paths without writing a second config file."""
     p = Path(path or os.environ.get(ENV_CONFIG) or DEFAULT_PATH)
     try:
         data = tomllib.loads(p.read_text())
@@ -191,6 +196,15 @@ def load(path: str | os.PathLike | None = None, overrides: dict[str, Any] | None
         raise ConfigError(str(p), "file not found") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(str(p), f"not valid TOML: {e}") from None
+    env = os.environ.get(ENV_OVERRIDES)
+    if env:
+        try:
+            extra = json.loads(env)
+        except json.JSONDecodeError as e:
+            raise ConfigError(ENV_OVERRIDES, f"not valid JSON: {e}") from None
+        if not isinstance(extra, dict):
+            raise ConfigError(ENV_OVERRIDES, "expected a JSON object of dotted keys")
+        overrides = {**extra, **(overrides or {})}
     for key, value in (overrides or {}).items():
         node = data
         *parents, leaf = key.split(".")

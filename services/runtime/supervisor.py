@@ -15,7 +15,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
@@ -50,6 +50,8 @@ class Child:
     health_at: float = 0.0
     log_path: Path | None = None
     backoff_i: int = field(default=0)
+    oneshot: bool = False  # exits 0 when its job is done: not restarted
+    finished: bool = False
 
     @property
     def alive(self) -> bool:
@@ -66,10 +68,12 @@ class Supervisor:
         log_dir: str | os.PathLike | None = None,
         status_file: str | os.PathLike | None = None,
         extra: Sequence[tuple[str, list[str]]] = (),
+        oneshot: Sequence[tuple[str, list[str]]] = (),
+        env: dict[str, str] | None = None,
         router_config: str | None = None,
     ) -> None:
         self.endpoint = endpoint
-        self.env = dict(os.environ, **{zsession.ENV_CONNECT: endpoint, "PYTHONUNBUFFERED": "1"})
+        self.env = dict(os.environ, **{zsession.ENV_CONNECT: endpoint, "PYTHONUNBUFFERED": "1"}, **(env or {}))
         if config_path:
             self.env["FSD_CAR_CONFIG"] = str(config_path)
         py = sys.executable
@@ -83,6 +87,8 @@ class Supervisor:
             self.children.append(Child(name, [py, "-m", "services.cli.main", "service", name]))
         for name, argv in extra:
             self.children.append(Child(name, argv))
+        for name, argv in oneshot:
+            self.children.append(Child(name, argv, oneshot=True))
         self.log_dir = Path(log_dir) if log_dir else None
         self.status_file = Path(status_file) if status_file else None
         self.stop_event = threading.Event()
@@ -114,9 +120,13 @@ class Supervisor:
             if c.backoff_i and now - c.started_at > STABLE_S:
                 c.backoff_i = 0
             return
-        # died: schedule a restart with backoff
         c.last_exit = code
         c.proc = None
+        if c.oneshot and code == 0:
+            c.finished = True
+            c.next_start = float("inf")
+            return
+        # died: schedule a restart with backoff
         c.restarts += 1
         c.next_start = now + BACKOFF_S[min(c.backoff_i, len(BACKOFF_S) - 1)]
         c.backoff_i += 1
@@ -195,7 +205,13 @@ class Supervisor:
             self._check(c, now)
         self._write_status()
 
-    def run(self, show_table: bool = True, duration_s: float | None = None, table_period_s: float = 1.0) -> int:
+    def finished(self) -> bool:
+        """True once every one-shot child has finished its job (False when there are none)."""
+        shots = [c for c in self.children if c.oneshot]
+        return bool(shots) and all(c.finished for c in shots)
+
+    def run(self, show_table: bool = True, duration_s: float | None = None, table_period_s: float = 1.0,
+            status_hook: Callable[[Supervisor], str | None] | None = None) -> int:
         from services.runtime.node import install_stop_signals
 
         install_stop_signals(self.stop_event)
@@ -209,9 +225,12 @@ class Supervisor:
                 now = time.monotonic()
                 if show_table and now >= next_table:
                     table = self.format_table(self.status())
+                    extra = status_hook(self) if status_hook else None
+                    if extra:
+                        table = f"{extra}\n{table}"
                     print(("\x1b[H\x1b[2J" if tty else "") + table + ("" if tty else "\n"), flush=True)
                     next_table = now + (table_period_s if tty else 5 * table_period_s)
-                if t_end and now >= t_end:
+                if (t_end and now >= t_end) or self.finished():
                     break
         finally:
             self.shutdown()

@@ -1,0 +1,94 @@
+"""`fsd sim`: the simulated car as fast as possible, straight into a recording of raw streams plus truth."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+from services.sim.track import DISCIPLINES, Track
+
+
+def load_track(spec: str, laps: int | None = None) -> Track:
+    """A built-in track by name, or a cone CSV file (FS simulator format)."""
+    from services.sim.track_builtin import BUILTIN, builtin_track
+
+    if spec in BUILTIN:
+        track = builtin_track(spec)
+        if laps is not None:
+            track.laps = laps
+        return track
+    if Path(spec).exists():
+        from services.sim.track_csv import load_track_csv
+
+        return load_track_csv(spec, laps=laps)
+    raise SystemExit(f"fsd sim: no built-in track or file {spec!r} (built-in: {', '.join(sorted(BUILTIN))})")
+
+
+def add_scenario_args(p: argparse.ArgumentParser, default_track: str = "trackdrive") -> None:
+    p.add_argument("--track", default=default_track,
+                   help=f"built-in ({', '.join(DISCIPLINES)}) or a cone CSV file (default {default_track})")
+    p.add_argument("--laps", type=int, help="laps to drive (default: the discipline's)")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (same seed, same run)")
+    p.add_argument("--no-lidar", action="store_true", help="leave the LiDAR out")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND:TARGET:ARGS",
+                   help="inject a fault (repeatable), e.g. outage:gnss:60:10, jump:gnss1:30:10, delay:all:0.05, "
+                        "duplicate:fsd/raw/can:0.01, clockjump:dcu:40:0.5 (see services/sim/faults.py)")
+    p.add_argument("--config", help="car config TOML")
+
+
+def build_engine(args: argparse.Namespace):
+    from services.runtime import carconfig
+    from services.sim.engine import SimEngine
+    from services.sim.faults import FaultPlan
+
+    config = carconfig.load(args.config)
+    track = load_track(args.track, args.laps)
+    faults = FaultPlan.parse(args.fault, args.seed)
+    return SimEngine(config, track, seed=args.seed, lidar=not args.no_lidar, faults=faults)
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from services.recorder.mcap_io import McapSink
+    from services.sim.engine import to_records
+
+    engine = build_engine(args)
+    counts: Counter[str] = Counter()
+    t0 = time.monotonic()
+    next_report = t0 + 1.0
+    meta = {"track": args.track, "laps": engine.scenario.line.lap_s and len(engine.scenario.line.lap_s),
+            "seed": args.seed, "lidar": engine.lidar_enabled, "faults": ";".join(args.fault)}
+    last_t = engine.epoch_ns
+    with McapSink(args.output, compression=args.compression, metadata=meta) as sink:
+        for rec in to_records(engine):
+            sink.write(rec)
+            counts[rec.key] += 1
+            last_t = max(last_t, rec.log_time)
+            now = time.monotonic()
+            if now >= next_report and not args.quiet:
+                sim_s = (last_t - engine.epoch_ns) / 1e9
+                print(f"\rsim {sim_s:7.1f} s  lap {engine.scenario.line.laps_done(engine.scenario.driver.s)}  "
+                      f"{sum(counts.values()):>9} records  {sim_s / (now - t0):5.1f}x real time",
+                      end="", file=sys.stderr, flush=True)
+                next_report = now + 1.0
+    wall = time.monotonic() - t0
+    sim_s = (last_t - engine.epoch_ns) / 1e9
+    if not args.quiet:
+        print(file=sys.stderr)
+    print(json.dumps({"output": args.output, "sim_s": round(sim_s, 3), "wall_s": round(wall, 3),
+                      "realtime_factor": round(sim_s / wall, 2) if wall else None, "records": sum(counts.values()),
+                      "done": bool(engine.scenario.done), "faults": engine.faults.counts,
+                      "keys": dict(sorted(counts.items()))}))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sim", help="simulate a run as fast as possible into a recording (raw streams + truth)")
+    add_scenario_args(p)
+    p.add_argument("-o", "--output", required=True, help="MCAP file to write")
+    p.add_argument("--compression", default="zstd", choices=["none", "lz4", "zstd"])
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.set_defaults(func=cmd_sim)
