@@ -16,6 +16,7 @@ from services.runtime.node import Source
 
 BUILDERS: dict[str, str] = {
     "heartbeat": "services.heartbeat:build",
+    "sim": "services.sim.service:build",
 }
 
 # Services `fsd up` starts when none are named, in start order.

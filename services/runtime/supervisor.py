@@ -211,13 +211,15 @@ class Supervisor:
         return bool(shots) and all(c.finished for c in shots)
 
     def run(self, show_table: bool = True, duration_s: float | None = None, table_period_s: float = 1.0,
-            status_hook: Callable[[Supervisor], str | None] | None = None) -> int:
+            status_hook: Callable[[Supervisor], str | None] | None = None, linger_s: float = 0.0) -> int:
+        """Supervise until SIGINT/SIGTERM, `duration_s`, or all one-shot children finished (+ `linger_s`)."""
         from services.runtime.node import install_stop_signals
 
         install_stop_signals(self.stop_event)
         self.start()
         t_end = time.monotonic() + duration_s if duration_s else None
         next_table = 0.0
+        finished_at: float | None = None
         tty = sys.stdout.isatty()
         try:
             while not self.stop_event.wait(0.1):
@@ -230,7 +232,9 @@ class Supervisor:
                         table = f"{extra}\n{table}"
                     print(("\x1b[H\x1b[2J" if tty else "") + table + ("" if tty else "\n"), flush=True)
                     next_table = now + (table_period_s if tty else 5 * table_period_s)
-                if (t_end and now >= t_end) or self.finished():
+                if finished_at is None and self.finished():
+                    finished_at = now
+                if (t_end and now >= t_end) or (finished_at is not None and now - finished_at >= linger_s):
                     break
         finally:
             self.shutdown()

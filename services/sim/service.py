@@ -1,0 +1,43 @@
+"""`fsd service sim`: the live simulated car as a service ([sim] in the car config picks the scenario)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from services.runtime.carconfig import CarConfig
+from services.runtime.core import ServiceCore
+from services.runtime.node import Source
+from services.sim.faults import FaultPlan
+
+
+class SimCore(ServiceCore):
+    """No inputs: the simulator only produces. Health details carry its progress."""
+
+    name = "sim"
+
+    def __init__(self, live) -> None:
+        super().__init__()
+        self.live = live
+
+    def details(self) -> dict[str, float]:
+        return self.live.progress()
+
+
+def build(config: CarConfig) -> tuple[ServiceCore, Sequence[Source]]:
+    from services.sim.cli import load_track
+    from services.sim.engine import SimEngine
+    from services.sim.live import LiveSim
+
+    track_spec = config.get("sim.track", str, "autocross")
+    laps = config.get("sim.laps", int, 0) or None
+    seed = config.get("sim.seed", int, 0)
+    lidar = config.get("sim.lidar", bool, True)
+    faults = config.get("sim.faults", list, [])
+    speed = config.get("sim.speed", float, 1.0)
+
+    def make_engine(epoch_ns: int) -> SimEngine:
+        return SimEngine(config, load_track(track_spec, laps), seed=seed, lidar=lidar,
+                         faults=FaultPlan.parse(faults, seed), epoch_ns=epoch_ns)
+
+    live = LiveSim(make_engine, config, speed=speed)
+    return SimCore(live), [live]
