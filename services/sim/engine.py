@@ -13,6 +13,7 @@ services must recover the global base from GNSS time / PPS and the VN-300's GPS 
 
 from __future__ import annotations
 
+import bisect
 import heapq
 import itertools
 import math
@@ -38,6 +39,7 @@ TRUTH_RATE_HZ = 200.0
 DEFAULT_ORIGIN_DEG = (49.3297, 8.5735, 103.0)
 CAN_LATENCY_NS = 200_000  # frame transmission + controller, measurement -> receive
 SERIAL_BAUD = 921_600
+LIDAR_IMU_PERIOD_NS = 10_000_000  # the Ouster IMU at 100 Hz (thesis table 3.2)
 
 
 @dataclass(slots=True)
@@ -99,7 +101,10 @@ class SimEngine:
             except ImportError:  # the LiDAR simulator is optional until it lands
                 self.lidar_enabled = False
             else:
-                self.lidar = LidarSim(self.cfg, self.track.cones_xy, self.track.colours, self.seed)
+                from services.sim.lidar_sim import LidarSimConfig
+
+                cfg = LidarSimConfig.from_car_config(self.cfg, clock_ref_ns=self.epoch_ns)
+                self.lidar = LidarSim(cfg, self.track.cones_xy, self.track.colours, self.seed)
 
     def _lla(self, enu: np.ndarray) -> tuple[float, float, float]:
         lla = self.origin.to_lla(float(enu[0]), float(enu[1]), float(enu[2]))
@@ -205,6 +210,7 @@ class SimEngine:
         order = 0
         truth = self.scenario.sample()
         next_sweep = 0
+        next_lidar_imu = 0
         while True:
             batch: list[Emission] = []
             if truth.t_ns >= self._next_truth:
@@ -215,10 +221,14 @@ class SimEngine:
             batch.extend(self._pps(truth.t_ns))
             if self.lidar is not None:
                 self.lidar_track(truth)
-                while truth.t_ns >= next_sweep + self.lidar.sweep_ns and not self.faults.dropped(
+                if truth.t_ns >= next_lidar_imu:
+                    batch.append(Emission(self.epoch_ns + truth.t_ns, "ouster_imu",
+                                          self.lidar.imu_packet(self.epoch_ns + truth.t_ns, truth)))
+                    next_lidar_imu += LIDAR_IMU_PERIOD_NS
+                while truth.t_ns >= next_sweep + self.lidar.period_ns and not self.faults.dropped(
                         "lidar", next_sweep / NS_PER_S):
                     batch.extend(self._lidar_sweep(next_sweep, truth.t_ns))
-                    next_sweep += self.lidar.sweep_ns
+                    next_sweep += self.lidar.period_ns
             for e in batch:
                 heapq.heappush(heap, (e.t_ns, order, e))
                 order += 1
@@ -235,21 +245,27 @@ class SimEngine:
 
     # --- LiDAR (optional until its simulator lands) ---------------------------------------------------------
     def lidar_track(self, truth: TruthSample) -> None:
-        self._poses = getattr(self, "_poses", [])
-        self._poses.append((truth.t_ns, truth.x, truth.y, truth.yaw))
-        if len(self._poses) > 400:
-            del self._poses[:200]
+        """Keep the last ~0.4 s of poses: a sweep (<= 0.1 s) is cast from them once it is complete."""
+        if not hasattr(self, "_pose_t"):
+            self._pose_t: list[int] = []
+            self._pose_v: list[tuple[float, float, float]] = []
+        self._pose_t.append(truth.t_ns)
+        self._pose_v.append((truth.x, truth.y, truth.yaw))
+        if len(self._pose_t) > 400:
+            del self._pose_t[:200], self._pose_v[:200]
 
     def _pose_at(self, t_global_ns: int) -> tuple[float, float, float]:
         t = t_global_ns - self.epoch_ns
-        poses = self._poses
-        for (t0, x0, y0, a0), (t1, x1, y1, a1) in itertools.pairwise(poses):
-            if t0 <= t <= t1:
-                w = (t - t0) / (t1 - t0) if t1 > t0 else 0.0
-                da = (a1 - a0 + math.pi) % (2 * math.pi) - math.pi
-                return x0 + w * (x1 - x0), y0 + w * (y1 - y0), a0 + w * da
-        _, x, y, a = poses[-1] if t > poses[-1][0] else poses[0]
-        return x, y, a
+        ts, vs = self._pose_t, self._pose_v
+        i = bisect.bisect_left(ts, t)
+        if i <= 0:
+            return vs[0]
+        if i >= len(ts):
+            return vs[-1]
+        (x0, y0, a0), (x1, y1, a1) = vs[i - 1], vs[i]
+        w = (t - ts[i - 1]) / (ts[i] - ts[i - 1])
+        da = (a1 - a0 + math.pi) % (2 * math.pi) - math.pi
+        return x0 + w * (x1 - x0), y0 + w * (y1 - y0), a0 + w * da
 
     def _lidar_sweep(self, t0_ns: int, now_ns: int) -> list[Emission]:
         """A whole sweep, cast once its last column's pose is known, so its packets leave at the sweep's end

@@ -70,7 +70,10 @@ class LiveTransports:
             self.vn300.write(payload)  # type: ignore[arg-type]
             self.counts["vn300"] += 1
         elif channel in ("ouster_lidar", "ouster_imu") and self.lidar is not None:
-            (self.lidar.send_lidar if channel == "ouster_lidar" else self.lidar.send_imu)(payload)
+            if channel == "ouster_lidar":
+                self.lidar.send_lidar([payload])
+            else:
+                self.lidar.send_imu(payload)
             self.counts["ouster"] += 1
 
     def close(self) -> None:
