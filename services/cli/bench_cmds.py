@@ -7,6 +7,7 @@ import importlib
 
 BENCHES = {
     "transport": "services.bench.transport",
+    "lidar_sim": "services.bench.lidar_sim",
 }
 
 
