@@ -17,6 +17,8 @@ from services.runtime.node import Source
 BUILDERS: dict[str, str] = {
     "heartbeat": "services.heartbeat:build",
     "sim": "services.sim.service:build",
+    "gateway": "services.gateway.service:build",
+    "ins": "services.ins.service:build",
 }
 
 # Services `fsd up` starts when none are named, in start order.

@@ -7,6 +7,8 @@ import importlib
 
 BENCHES = {
     "transport": "services.bench.transport",
+    "gateway": "services.bench.gateway",
+    "ins": "services.bench.ins",
     "lidar_sim": "services.bench.lidar_sim",
 }
 

@@ -7,6 +7,8 @@ import importlib
 
 # Each driver package contributes its own `decode` sub-verb: module -> function(subparsers).
 DECODERS = {
+    "can": "services.gateway.cli:register_decode",
+    "vn300": "services.ins.cli:register_decode",
     "ouster": "services.lidar.cli:register_decode",
 }
 

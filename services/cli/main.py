@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from services.cli import bench_cmds, decode_cmds, run_cmd, service_cmds, transport_cmds
+from services.sim import cli as sim_cli
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -16,6 +17,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="verb", metavar="VERB")
     sub.required = True
     run_cmd.register(sub)
+    sim_cli.register(sub)
     service_cmds.register(sub)
     transport_cmds.register(sub)
     bench_cmds.register(sub)

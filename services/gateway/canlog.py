@@ -9,10 +9,11 @@ One dict per frame::
 undecodable, out_of_range), then one summary dict ``{"summary": true, "frames", "decoded", "unknown",
 "rejected", "reasons", "counter_gaps", "frames_lost", "counter_repeats"}``. Backs ``fsd decode can LOG --dbc FILE``.
 
-Channels: ``bus_of_channel`` maps the log's channel (as a string) to a bus name; by default a string channel
-is the bus name and an integer channel n (ASC/BLF) is ``can{n}``, so the same capture in any format decodes
-to the same lines. Times are float seconds rounded to the microsecond (candump's resolution); ASC files are
-read with absolute timestamps (python-can's ASC writer keeps the start time only to the millisecond).
+Channels: a string channel is taken as is and an integer channel n (ASC/BLF) becomes ``can{n}``, so the
+same capture in any format decodes to the same lines; ``bus_of_channel`` then renames channels (keys: the raw
+channel or its ``can{n}`` name) to logical bus names, e.g. ``{"can0": "vehicle", "can1": "sensors"}``.
+Times are float seconds rounded to the microsecond (candump's resolution); ASC files are read with absolute
+timestamps (python-can's ASC writer keeps the start time only to the millisecond).
 """
 
 from __future__ import annotations
@@ -60,7 +61,14 @@ def default_bus(channel: Any) -> str:
     return f"can{channel}" if isinstance(channel, int) else str(channel)
 
 
-def _reader(path: Path) -> Any:
+def bus_name(channel: Any, channel_map: Mapping[str, str]) -> str:
+    """The logical bus of a log channel: `channel_map` (str keys) by raw channel, then by its can{n} name."""
+    name = default_bus(channel)
+    return channel_map.get(str(channel), channel_map.get(name, name))
+
+
+def open_log(path: Path) -> Any:
+    """A python-can reader for the file (ASC with absolute timestamps); raises `CanLogError`."""
     if not path.is_file():
         raise CanLogError(f"{path}: no such file")
     try:
@@ -82,11 +90,11 @@ def decode_log(
     tracker = CounterTracker()
     totals: Counter[str] = Counter()
     reasons: Counter[str] = Counter()
-    reader = _reader(Path(path))
+    reader = open_log(Path(path))
     try:
         for msg in reader:
             totals["frames"] += 1
-            bus = channel_map.get(str(msg.channel), default_bus(msg.channel))
+            bus = bus_name(msg.channel, channel_map)
             rec: dict[str, Any] = {
                 "time": round(float(msg.timestamp), 6),
                 "bus": bus,

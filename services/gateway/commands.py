@@ -17,7 +17,7 @@ from services.gateway.dbc_map import DEFAULT_MAP, Protection, compile_mapping, m
 from services.gateway.decoder import frame_crc
 
 DEFAULT_ALLOW_LIST: dict[str, list[str | int]] = {
-    "can0": ["DV_Throttle", "DV_Steer", "DV_Brake", "DV_Shift", "DV_Status"],
+    "vehicle": ["DV_Throttle", "DV_Steer", "DV_Brake", "DV_Shift", "DV_Status"],
 }
 
 

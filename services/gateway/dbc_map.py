@@ -2,7 +2,7 @@
 
 A mapping is a plain dict (from TOML later), one entry per output stream::
 
-    {"wheels": {"bus": "can0", "message": "WheelSpeeds",
+    {"wheels": {"bus": "vehicle", "message": "WheelSpeeds",
                 "signals": {"fl": "WheelSpeed_FL", "fr": ..., "rl": ..., "rr": ...}, "unit": "rpm"}, ...}
 
 Entry keys: ``bus`` (DBC bus name), ``message`` (DBC message name), ``signals`` (role -> DBC signal name),
@@ -31,7 +31,7 @@ import cantools
 from cantools.database import Database, Message, Signal
 
 DBC_DIR = Path(__file__).resolve().parents[2] / "deploy" / "dbc"
-DEFAULT_DBC_PATHS: dict[str, Path] = {"can0": DBC_DIR / "vehicle.dbc", "can1": DBC_DIR / "sensors.dbc"}
+DEFAULT_DBC_PATHS: dict[str, Path] = {"vehicle": DBC_DIR / "vehicle.dbc", "sensors": DBC_DIR / "sensors.dbc"}
 
 COUNTER_SUFFIXES = ("_Counter", "_AliveCounter")
 CHECKSUM_SUFFIXES = ("_CRC", "_Checksum")
@@ -85,33 +85,33 @@ STREAM_KINDS: dict[str, StreamKind] = {
 
 DEFAULT_MAP: dict[str, dict[str, Any]] = {
     "wheels": {
-        "bus": "can0",
+        "bus": "vehicle",
         "message": "WheelSpeeds",
         "signals": {"fl": "WheelSpeed_FL", "fr": "WheelSpeed_FR", "rl": "WheelSpeed_RL", "rr": "WheelSpeed_RR"},
         "unit": "rpm",
     },
-    "steering": {"bus": "can0", "message": "SteeringAngle", "signals": {"angle": "Steering_Angle"}, "unit": "deg"},
+    "steering": {"bus": "vehicle", "message": "SteeringAngle", "signals": {"angle": "Steering_Angle"}, "unit": "deg"},
     "brakes": {
-        "bus": "can0",
+        "bus": "vehicle",
         "message": "BrakePressure",
         "signals": {"front": "Brake_Pressure_Front", "rear": "Brake_Pressure_Rear"},
         "unit": "bar",
     },
     "gnss_time": {
-        "bus": "can0",
+        "bus": "vehicle",
         "message": "GNSS_Time",
         "signals": {"week": "GNSS_Week", "tow_ns": "GNSS_TOW", "pps_ref": "GNSS_PPS_Ref", "valid": "GNSS_Time_Valid"},
         "units": {"tow_ns": "ms"},
     },
-    "pps": {"bus": "can0", "message": "GNSS_PPS", "signals": {}},
+    "pps": {"bus": "vehicle", "message": "GNSS_PPS", "signals": {}},
     "correvit": {
-        "bus": "can1",
+        "bus": "sensors",
         "message": "Correvit_Motion",
         "signals": {"vx": "Correvit_Vx", "vy": "Correvit_Vy", "speed": "Correvit_Speed", "angle": "Correvit_Angle"},
         "units": {"vx": "m/s", "vy": "m/s", "speed": "m/s", "angle": "deg"},
     },
     "correvit_info": {
-        "bus": "can1",
+        "bus": "sensors",
         "message": "Correvit_Info",
         "signals": {"distance": "Correvit_Distance", "state": "Correvit_State", "quality": "Correvit_Quality"},
     },

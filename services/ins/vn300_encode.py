@@ -84,3 +84,29 @@ def from_si(spec: FieldSpec, value: Any) -> Any:
     units = spec.units * len(vals) if len(spec.units) == 1 else spec.units
     out = tuple(v / _SI_SCALE[u] if u in _SI_SCALE else v for v, u in zip(vals, units, strict=True))
     return out[0] if len(out) == 1 else out
+
+
+class PacketEncoder:
+    """`encode_packet` for one fixed field selection, with the header and field order computed once.
+
+    `encode(values)` takes the values in selection order (protocol units), as a mapping or a sequence.
+    """
+
+    def __init__(self, keys: Iterable[tuple[str, str]]) -> None:
+        self.keys = tuple(keys)
+        try:
+            self._header, self._order = layout_header(self.keys)
+        except Vn300Error as e:
+            raise Vn300EncodeError(str(e)) from None
+        index = {k: i for i, k in enumerate(self.keys)}
+        self._perm = [index[s.key] for s in self._order]
+
+    def encode(self, values: Mapping[tuple[str, str], Any] | list[Any] | tuple[Any, ...]) -> bytes:
+        if isinstance(values, Mapping):
+            vals = [values[s.key] for s in self._order]
+        else:
+            if len(values) != len(self.keys):
+                raise Vn300EncodeError(f"expected {len(self.keys)} values, got {len(values)}")
+            vals = [values[i] for i in self._perm]
+        body = self._header + b"".join(encode_field(s, v) for s, v in zip(self._order, vals, strict=True))
+        return bytes([SYNC]) + body + crc16_xmodem(body).to_bytes(2, "big")

@@ -148,7 +148,9 @@ class Node:
     def start(self) -> None:
         self._token = self.session.liveliness().declare_token(keys.ALIVE.format(service=self.name))
         for pattern in self.core.inputs():
-            self._subs.append(self.session.declare_subscriber(pattern, self._on_sample))
+            # REMOTE only: what this node publishes (its sources' raw messages) it already handles itself
+            self._subs.append(self.session.declare_subscriber(pattern, self._on_sample,
+                                                              allowed_origin=zenoh.Locality.REMOTE))
         self._threads.append(threading.Thread(target=self._worker, name=f"{self.name}-core", daemon=True))
         self._threads.append(
             HealthPublisher(self.session, self.name, self.health, self.stop_event, self.health_period_s)

@@ -91,7 +91,7 @@ class SimEngine:
         from services.sim.wire_can import CanWire
         from services.sim.wire_vn300 import Vn300Wire
 
-        self.can = CanWire(self.cfg)
+        self.can = CanWire(self.cfg, seed=self.seed)
         self.vn300 = Vn300Wire()
         self.lidar = None
         if self.lidar_enabled:
@@ -145,9 +145,8 @@ class SimEngine:
 
     def _device_emissions(self, x: Measurement) -> list[Emission]:
         t_global = self.epoch_ns + x.t_ns
-        if x.kind in ("wheels", "steering", "brakes", "correvit"):
-            return [Emission(t_global + CAN_LATENCY_NS, f"can:{bus}", (aid, data))
-                    for bus, aid, data in self.can.frames(x.kind, x.values)]
+        if self.can.measurement(x.kind, t_global, x.values):
+            return []  # queued on the bus; leaves through _can_due
         packet = self._vn300_packet(x, t_global)
         if packet is None:
             return []
@@ -181,15 +180,16 @@ class SimEngine:
         return GnssAntennaFix(t_global, lat, lon, alt, tuple(g["vel_ned"]), tuple(g["pos_std"]), fix=int(g["fix"]),
                               num_sats=int(g["num_sats"]))
 
-    def _pps(self, t_ns: int) -> list[Emission]:
-        """PPS edges and GNSS time frames on the vehicle bus (each whole GPS second)."""
-        out = []
-        while self.epoch_ns + self._next_pps <= self.epoch_ns + t_ns:
-            edge_global = self._edge_global(self._next_pps)
-            for delay_ns, bus, aid, data in self.can.pps_frames(edge_global):
-                out.append(Emission(edge_global + delay_ns + CAN_LATENCY_NS, f"can:{bus}", (aid, data)))
-            self._next_pps = self._edge_global(self._next_pps) - self.epoch_ns + NS_PER_S
-        return out
+    def _pps(self, t_ns: int) -> None:
+        """PPS edges (and the GNSS time frames labelling them) on the vehicle bus, each whole GPS second."""
+        while self._next_pps <= t_ns:
+            edge = self._edge_global(self._next_pps)
+            self.can.pps(edge, edge)
+            self._next_pps = edge - self.epoch_ns + NS_PER_S
+
+    def _can_due(self, t_ns: int) -> list[Emission]:
+        return [Emission(f.t_ns + CAN_LATENCY_NS, f"can:{f.bus}", (f.arbitration_id, f.data))
+                for f in self.can.due(self.epoch_ns + t_ns)]
 
     def _edge_global(self, t_ns: int) -> int:
         """The next whole GPS second at or after epoch + t_ns."""
@@ -217,7 +217,8 @@ class SimEngine:
                 batch.append(Emission(self.epoch_ns + truth.t_ns, keys.TRUTH_STATE.key(), self._truth(truth)))
             for x in self._apply_faults(self.sensors.step(truth)):
                 batch.extend(self._device_emissions(x))
-            batch.extend(self._pps(truth.t_ns))
+            self._pps(truth.t_ns)
+            batch.extend(self._can_due(truth.t_ns))
             if self.lidar is not None:
                 self.lidar_track(truth)
                 if truth.t_ns >= next_lidar_imu:
@@ -238,6 +239,10 @@ class SimEngine:
             if truth.done or truth.t_ns >= self.t_max_ns:
                 break
             truth = self.scenario.step()
+        for f in self.can.drain():
+            heapq.heappush(heap, (f.t_ns + CAN_LATENCY_NS, order, Emission(f.t_ns + CAN_LATENCY_NS, f"can:{f.bus}",
+                                                                           (f.arbitration_id, f.data))))
+            order += 1
         while heap:
             yield heapq.heappop(heap)[2]
         self.done = True

@@ -14,6 +14,9 @@ from services.gateway.dbc_map import DEFAULT_DBC_PATHS, load_dbcs
 T0 = 1_780_315_200.0  # whole second: ASC headers keep the start time to the millisecond only
 
 
+CHANNEL_OF = {"vehicle": "can0", "sensors": "can1"}  # as the car's candump names them
+
+
 def frames() -> list[can.Message]:
     enc = StreamEncoder(load_dbcs())
     out = []
@@ -21,7 +24,12 @@ def frames() -> list[can.Message]:
     def add(t: float, bus: str, ident: int, data: bytes, **kw) -> None:
         out.append(
             can.Message(
-                timestamp=T0 + t, arbitration_id=ident, data=data, channel=bus, is_extended_id=ident > 0x7FF, **kw
+                timestamp=T0 + t,
+                arbitration_id=ident,
+                data=data,
+                channel=CHANNEL_OF.get(bus, bus),
+                is_extended_id=ident > 0x7FF,
+                **kw,
             )
         )
 
@@ -53,8 +61,11 @@ def logs(tmp_path_factory):
     return paths
 
 
+CHANNELS = {"can0": "vehicle", "can1": "sensors"}  # the car's channels -> logical bus names
+
+
 def decode(path):
-    return [json.dumps(r, sort_keys=True) for r in decode_log(path, DEFAULT_DBC_PATHS)]
+    return [json.dumps(r, sort_keys=True) for r in decode_log(path, DEFAULT_DBC_PATHS, CHANNELS)]
 
 
 def test_all_formats_same_lines(logs):
@@ -64,9 +75,9 @@ def test_all_formats_same_lines(logs):
 
 
 def test_records_and_summary(logs):
-    recs = list(decode_log(logs["blf"], DEFAULT_DBC_PATHS))
+    recs = list(decode_log(logs["blf"], DEFAULT_DBC_PATHS, CHANNELS))
     first = recs[0]
-    assert first["time"] == T0 and first["bus"] == "can1" and first["message"] == "Correvit_Motion"
+    assert first["time"] == T0 and first["bus"] == "sensors" and first["message"] == "Correvit_Motion"
     assert first["signals"] == {
         "Correvit_Vx": 10.0,
         "Correvit_Vy": -0.2,
@@ -94,7 +105,7 @@ def test_records_and_summary(logs):
 
 
 def test_single_dbc_list_and_channel_map(logs, tmp_path):
-    recs = list(decode_log(logs["asc"], [DEFAULT_DBC_PATHS["can1"]], bus_of_channel={1: "sensors", 0: "vehicle"}))
+    recs = list(decode_log(logs["asc"], [DEFAULT_DBC_PATHS["sensors"]], bus_of_channel={1: "sensors", 0: "vehicle"}))
     assert recs[0]["bus"] == "sensors" and recs[0]["message"] == "Correvit_Motion"
     assert recs[1]["bus"] == "vehicle" and recs[1]["status"] == "unknown"  # vehicle DBC not given
     assert recs[-1]["decoded"] == 20
@@ -110,5 +121,5 @@ def test_bad_files(tmp_path):
 
 
 def test_times_keep_microseconds(logs):
-    times = [r["time"] for r in decode_log(logs["log"], DEFAULT_DBC_PATHS) if "time" in r]
+    times = [r["time"] for r in decode_log(logs["log"], DEFAULT_DBC_PATHS, CHANNELS) if "time" in r]
     assert round((times[2] - T0) * 1e6) == 4017  # float seconds near 1.8e9 resolve ~0.24 us

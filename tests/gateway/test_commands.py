@@ -20,10 +20,10 @@ DBCS = load_dbcs()
 def test_allowed_command_bytes_exact_and_counter_rolls():
     enc = CommandEncoder(DBCS, DEFAULT_ALLOW_LIST)
     frames = [
-        enc.encode({"bus": "can0", "message": "DV_Steer", "signals": {"DV_Steer_AngleReq": -5.0}}) for _ in range(17)
+        enc.encode({"bus": "vehicle", "message": "DV_Steer", "signals": {"DV_Steer_AngleReq": -5.0}}) for _ in range(17)
     ]
     bus, ident, data = frames[0]
-    assert (bus, ident) == ("can0", 0x181)
+    assert (bus, ident) == ("vehicle", 0x181)
     raw = (-500) & 0xFFFF  # -5.00 deg at 0.01 deg
     body = raw.to_bytes(2, "little") + bytes([0])
     assert data == body + bytes([crc8_j1850(b"\x81\x01" + body)])
@@ -32,26 +32,26 @@ def test_allowed_command_bytes_exact_and_counter_rolls():
 
 
 def test_allow_list_by_id():
-    enc = CommandEncoder(DBCS, {"can0": [0x180]})
-    _, ident, data = enc.encode({"bus": "can0", "message": 0x180, "signals": {"DV_Throttle_Req": 12.5}})
+    enc = CommandEncoder(DBCS, {"vehicle": [0x180]})
+    _, ident, data = enc.encode({"bus": "vehicle", "message": 0x180, "signals": {"DV_Throttle_Req": 12.5}})
     assert ident == 0x180 and data[:2] == (1250).to_bytes(2, "little")
     with pytest.raises(CommandRefused, match="not_allowed"):
-        enc.encode({"bus": "can0", "message": "DV_Steer", "signals": {"DV_Steer_AngleReq": 0.0}})
+        enc.encode({"bus": "vehicle", "message": "DV_Steer", "signals": {"DV_Steer_AngleReq": 0.0}})
 
 
 @pytest.mark.parametrize(
     ("command", "reason"),
     [
-        ({"bus": "can0", "message": "WheelSpeeds", "signals": {}}, "not_allowed"),
-        ({"bus": "can1", "message": "Correvit_Motion", "signals": {}}, "not_allowed"),
+        ({"bus": "vehicle", "message": "WheelSpeeds", "signals": {}}, "not_allowed"),
+        ({"bus": "sensors", "message": "Correvit_Motion", "signals": {}}, "not_allowed"),
         ({"bus": "can5", "message": "DV_Steer", "signals": {}}, "unknown_bus"),
-        ({"bus": "can0", "message": "DV_Fly", "signals": {}}, "unknown_message"),
-        ({"bus": "can0", "message": 0x7FF, "signals": {}}, "unknown_message"),
-        ({"bus": "can0", "message": "DV_Steer", "signals": {"DV_Steer_AngleReq": 31.0}}, "bad_signals"),
-        ({"bus": "can0", "message": "DV_Steer", "signals": {"Bogus": 1}}, "bad_signals"),
-        ({"bus": "can0", "message": "DV_Steer", "signals": {}}, "bad_signals"),
-        ({"bus": "can0", "message": "DV_Steer", "signals": {"DV_Steer_AngleReq": "left"}}, "bad_signals"),
-        ({"bus": "can0", "message": "DV_Steer", "signals": [1]}, "malformed"),
+        ({"bus": "vehicle", "message": "DV_Fly", "signals": {}}, "unknown_message"),
+        ({"bus": "vehicle", "message": 0x7FF, "signals": {}}, "unknown_message"),
+        ({"bus": "vehicle", "message": "DV_Steer", "signals": {"DV_Steer_AngleReq": 31.0}}, "bad_signals"),
+        ({"bus": "vehicle", "message": "DV_Steer", "signals": {"Bogus": 1}}, "bad_signals"),
+        ({"bus": "vehicle", "message": "DV_Steer", "signals": {}}, "bad_signals"),
+        ({"bus": "vehicle", "message": "DV_Steer", "signals": {"DV_Steer_AngleReq": "left"}}, "bad_signals"),
+        ({"bus": "vehicle", "message": "DV_Steer", "signals": [1]}, "malformed"),
         ("steer left", "malformed"),
     ],
 )
@@ -66,7 +66,7 @@ def test_refusals_counted_with_reason(command, reason):
 
 def test_allow_list_must_name_known_messages():
     with pytest.raises(CommandRefused, match="allow_list"):
-        CommandEncoder(DBCS, {"can0": ["DV_Warp"]})
+        CommandEncoder(DBCS, {"vehicle": ["DV_Warp"]})
 
 
 def test_stream_encoder_errors():

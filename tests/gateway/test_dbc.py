@@ -26,9 +26,9 @@ def pack_le(fields: list[tuple[int, int, bool, int]], length: int) -> bytes:
 
 # message -> {signal: (start, length, signed, raw)}, raw values chosen to exercise sign bits and extremes
 LAYOUTS: dict[str, tuple[str, dict[str, tuple[int, int, bool, int]]]] = {
-    "GNSS_PPS": ("can0", {"GNSS_PPS_Counter": (0, 4, False, 11)}),
+    "GNSS_PPS": ("vehicle", {"GNSS_PPS_Counter": (0, 4, False, 11)}),
     "GNSS_Time": (
-        "can0",
+        "vehicle",
         {
             "GNSS_Week": (0, 16, False, 2420),
             "GNSS_TOW": (16, 30, False, 604_799_000),
@@ -39,7 +39,7 @@ LAYOUTS: dict[str, tuple[str, dict[str, tuple[int, int, bool, int]]]] = {
         },
     ),
     "WheelSpeeds": (
-        "can0",
+        "vehicle",
         {
             "WheelSpeed_FL": (0, 13, False, 8191),
             "WheelSpeed_FR": (13, 13, False, 1),
@@ -50,7 +50,7 @@ LAYOUTS: dict[str, tuple[str, dict[str, tuple[int, int, bool, int]]]] = {
         },
     ),
     "SteeringAngle": (
-        "can0",
+        "vehicle",
         {
             "Steering_Angle": (0, 16, True, -4500),
             "Steering_Counter": (16, 4, False, 2),
@@ -58,7 +58,7 @@ LAYOUTS: dict[str, tuple[str, dict[str, tuple[int, int, bool, int]]]] = {
         },
     ),
     "BrakePressure": (
-        "can0",
+        "vehicle",
         {
             "Brake_Pressure_Front": (0, 16, True, 25000),
             "Brake_Pressure_Rear": (16, 16, True, -1000),
@@ -67,7 +67,7 @@ LAYOUTS: dict[str, tuple[str, dict[str, tuple[int, int, bool, int]]]] = {
         },
     ),
     "DV_Throttle": (
-        "can0",
+        "vehicle",
         {
             "DV_Throttle_Req": (0, 16, False, 10000),
             "DV_Throttle_Counter": (16, 4, False, 3),
@@ -75,7 +75,7 @@ LAYOUTS: dict[str, tuple[str, dict[str, tuple[int, int, bool, int]]]] = {
         },
     ),
     "DV_Steer": (
-        "can0",
+        "vehicle",
         {
             "DV_Steer_AngleReq": (0, 16, True, -3000),
             "DV_Steer_Counter": (16, 4, False, 4),
@@ -83,7 +83,7 @@ LAYOUTS: dict[str, tuple[str, dict[str, tuple[int, int, bool, int]]]] = {
         },
     ),
     "DV_Brake": (
-        "can0",
+        "vehicle",
         {
             "DV_Brake_Req": (0, 16, False, 15000),
             "DV_Brake_Counter": (16, 4, False, 5),
@@ -91,7 +91,7 @@ LAYOUTS: dict[str, tuple[str, dict[str, tuple[int, int, bool, int]]]] = {
         },
     ),
     "DV_Shift": (
-        "can0",
+        "vehicle",
         {
             "DV_Gear_Req": (0, 4, False, 6),
             "DV_Clutch_Req": (8, 8, False, 200),
@@ -100,11 +100,11 @@ LAYOUTS: dict[str, tuple[str, dict[str, tuple[int, int, bool, int]]]] = {
         },
     ),
     "DV_Status": (
-        "can0",
+        "vehicle",
         {"DV_AS_State": (0, 4, False, 5), "DV_Status_Counter": (8, 4, False, 8), "DV_Status_CRC": (16, 8, False, 9)},
     ),
     "Correvit_Motion": (
-        "can1",
+        "sensors",
         {
             "Correvit_Vx": (0, 17, True, -65536),
             "Correvit_Vy": (17, 15, True, 16383),
@@ -114,7 +114,7 @@ LAYOUTS: dict[str, tuple[str, dict[str, tuple[int, int, bool, int]]]] = {
         },
     ),
     "Correvit_Info": (
-        "can1",
+        "sensors",
         {
             "Correvit_Distance": (0, 32, False, 4_000_000_000),
             "Correvit_State": (32, 8, False, 3),
@@ -147,14 +147,14 @@ def test_layout_bit_exact(name):
 @pytest.mark.parametrize(
     ("bus", "message", "signal", "value", "decoded"),
     [
-        ("can1", "Correvit_Motion", "Correvit_Vx", 12.3456, 12346 * 0.001),
-        ("can1", "Correvit_Motion", "Correvit_Vx", -0.0014, -1 * 0.001),
-        ("can1", "Correvit_Motion", "Correvit_Vy", -0.5004, -500 * 0.001),
-        ("can1", "Correvit_Motion", "Correvit_Angle", 3.26, 33 * 0.1),
-        ("can0", "WheelSpeeds", "WheelSpeed_FL", 123.45, 617 * 0.2),
-        ("can0", "SteeringAngle", "Steering_Angle", -12.344, -1234 * 0.01),
-        ("can0", "BrakePressure", "Brake_Pressure_Front", 45.678, 4568 * 0.01),
-        ("can0", "GNSS_Time", "GNSS_TOW", 345_601_000, 345_601_000),
+        ("sensors", "Correvit_Motion", "Correvit_Vx", 12.3456, 12346 * 0.001),
+        ("sensors", "Correvit_Motion", "Correvit_Vx", -0.0014, -1 * 0.001),
+        ("sensors", "Correvit_Motion", "Correvit_Vy", -0.5004, -500 * 0.001),
+        ("sensors", "Correvit_Motion", "Correvit_Angle", 3.26, 33 * 0.1),
+        ("vehicle", "WheelSpeeds", "WheelSpeed_FL", 123.45, 617 * 0.2),
+        ("vehicle", "SteeringAngle", "Steering_Angle", -12.344, -1234 * 0.01),
+        ("vehicle", "BrakePressure", "Brake_Pressure_Front", 45.678, 4568 * 0.01),
+        ("vehicle", "GNSS_Time", "GNSS_TOW", 345_601_000, 345_601_000),
     ],
 )
 def test_quantisation(bus, message, signal, value, decoded):
@@ -166,16 +166,16 @@ def test_quantisation(bus, message, signal, value, decoded):
 
 def test_resolutions_keep_noise_figures():
     """Quantisation noise (step / sqrt 12) stays well below the sensors' noise (protocols.md section 6)."""
-    motion = DBCS["can1"].get_message_by_name("Correvit_Motion")
+    motion = DBCS["sensors"].get_message_by_name("Correvit_Motion")
     vx, angle = motion.get_signal_by_name("Correvit_Vx"), motion.get_signal_by_name("Correvit_Angle")
     assert vx.scale == 0.001  # 0.2 % of 1 m/s = 2 mm/s >> 0.29 mm/s
     assert math.radians(angle.scale) / math.sqrt(12) < math.radians(0.2) / 5
-    wheels = DBCS["can0"].get_message_by_name("WheelSpeeds").get_signal_by_name("WheelSpeed_FL")
+    wheels = DBCS["vehicle"].get_message_by_name("WheelSpeeds").get_signal_by_name("WheelSpeed_FL")
     assert wheels.scale * 2 * math.pi / 60 * 0.25 < 0.01  # < 1 cm/s at a 0.25 m wheel radius
 
 
 def test_strict_encode_refuses_out_of_range():
-    msg = DBCS["can0"].get_message_by_name("SteeringAngle")
+    msg = DBCS["vehicle"].get_message_by_name("SteeringAngle")
     with pytest.raises(cantools.database.EncodeError):
         msg.encode({"Steering_Angle": 46.0, "Steering_Counter": 0, "Steering_CRC": 0})
 
@@ -185,7 +185,7 @@ def test_rates_and_buses():
     assert cycle["WheelSpeeds"] == cycle["SteeringAngle"] == cycle["BrakePressure"] == 10  # 100 Hz
     assert cycle["Correvit_Motion"] == 4  # 250 Hz
     assert cycle["GNSS_Time"] == cycle["GNSS_PPS"] == 1000
-    assert DEFAULT_DBC_PATHS["can1"].name == "sensors.dbc"
+    assert DEFAULT_DBC_PATHS["sensors"].name == "sensors.dbc"
     ids = sorted(m.frame_id for db in DBCS.values() for m in db.messages)
-    assert ids[0] == DBCS["can0"].get_message_by_name("GNSS_PPS").frame_id  # PPS has the highest priority
+    assert ids[0] == DBCS["vehicle"].get_message_by_name("GNSS_PPS").frame_id  # PPS has the highest priority
     assert all(i <= 0x7FF for i in ids)

@@ -65,8 +65,8 @@ def test_mapping_must_be_a_table():
 
 
 def test_missing_dbc_file_is_a_config_error(tmp_path):
-    with pytest.raises(GatewayConfigError, match=r"dbc\['can0'\]"):
-        load_dbcs({"can0": tmp_path / "missing.dbc"})
+    with pytest.raises(GatewayConfigError, match=r"dbc\['vehicle'\]"):
+        load_dbcs({"vehicle": tmp_path / "missing.dbc"})
 
 
 OTHER_CAR = """VERSION ""

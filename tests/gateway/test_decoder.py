@@ -70,29 +70,31 @@ def test_stream_round_trip_exact(stream, fields, expected):
 
 def test_bad_inputs_each_counted():
     dec, _ = make()
-    steer = DBCS["can0"].get_message_by_name("SteeringAngle")
+    steer = DBCS["vehicle"].get_message_by_name("SteeringAngle")
 
     def steering_frame(raw_angle: int, counter: int) -> bytes:
         data = bytearray((raw_angle & 0xFFFF).to_bytes(2, "little") + bytes([counter, 0]))
         data[3] = frame_crc(steer.frame_id, False, bytes(data), 3)
         return bytes(data)
 
-    assert dec.decode("can0", 0x110, steering_frame(1000, 0), 1).fields["angle"] == pytest.approx(math.radians(10))
-    assert dec.decode("can0", 0x7AB, b"\x00" * 8, 2) is None  # unknown id
+    assert dec.decode("vehicle", 0x110, steering_frame(1000, 0), 1).fields["angle"] == pytest.approx(math.radians(10))
+    assert dec.decode("vehicle", 0x7AB, b"\x00" * 8, 2) is None  # unknown id
     assert dec.decode("can9", 0x110, steering_frame(1000, 1), 3) is None  # unknown bus
-    assert dec.decode("can0", 0x110, steering_frame(1000, 1)[:3], 4) is None  # wrong DLC
-    assert dec.decode("can0", 0x110, steering_frame(5000, 1), 5) is None  # 50 deg > DBC max 45
+    assert dec.decode("vehicle", 0x110, steering_frame(1000, 1)[:3], 4) is None  # wrong DLC
+    assert dec.decode("vehicle", 0x110, steering_frame(5000, 1), 5) is None  # 50 deg > DBC max 45
     bad_crc = bytearray(steering_frame(1000, 1))
     bad_crc[3] ^= 0x01
-    assert dec.decode("can0", 0x110, bytes(bad_crc), 6) is None  # checksum
-    assert dec.decode("can0", 0x110, None, 7) is None  # malformed
-    assert dec.decode("can0", "x", b"", 8) is None  # malformed
+    assert dec.decode("vehicle", 0x110, bytes(bad_crc), 6) is None  # checksum
+    assert dec.decode("vehicle", 0x110, None, 7) is None  # malformed
+    assert dec.decode("vehicle", "x", b"", 8) is None  # malformed
     # counter 0 -> 3: frames 1 and 2 lost (the rejected ones above never updated the counter)
-    assert dec.decode("can0", 0x110, steering_frame(1000, 3), 9).counter == 3
-    assert dec.decode("can0", 0x110, steering_frame(1000, 3), 10) is None  # repeated counter: stale
-    cmd = DBCS["can0"].get_message_by_name("DV_Status")
+    assert dec.decode("vehicle", 0x110, steering_frame(1000, 3), 9).counter == 3
+    assert dec.decode("vehicle", 0x110, steering_frame(1000, 3), 10) is None  # repeated counter: stale
+    cmd = DBCS["vehicle"].get_message_by_name("DV_Status")
     assert (
-        dec.decode("can0", cmd.frame_id, cmd.encode({"DV_AS_State": 2, "DV_Status_Counter": 0, "DV_Status_CRC": 0}), 11)
+        dec.decode(
+            "vehicle", cmd.frame_id, cmd.encode({"DV_AS_State": 2, "DV_Status_Counter": 0, "DV_Status_CRC": 0}), 11
+        )
         is None
     )  # crc 0 wrong
     c = dec.counters
@@ -103,10 +105,10 @@ def test_bad_inputs_each_counted():
 
 def test_unmapped_known_message_is_counted():
     dec, _ = make()
-    cmd = DBCS["can0"].get_message_by_name("DV_Throttle")
+    cmd = DBCS["vehicle"].get_message_by_name("DV_Throttle")
     data = bytearray(cmd.encode({"DV_Throttle_Req": 50.0, "DV_Throttle_Counter": 0, "DV_Throttle_CRC": 0}))
     data[3] = frame_crc(cmd.frame_id, False, bytes(data), 3)
-    assert dec.decode("can0", cmd.frame_id, bytes(data), 1) is None
+    assert dec.decode("vehicle", cmd.frame_id, bytes(data), 1) is None
     assert dec.counters["unmapped"] == 1 and dec.counters["checksum"] == 0
 
 
@@ -125,7 +127,7 @@ KNOWN_IDS = sorted({(bus, m.frame_id) for bus, db in DBCS.items() for m in db.me
 
 @settings(max_examples=400, deadline=None)
 @given(
-    bus=st.sampled_from(["can0", "can1", "can2", ""]),
+    bus=st.sampled_from(["vehicle", "sensors", "can2", ""]),
     ident=st.one_of(st.integers(0, 0x1FFFFFFF), st.sampled_from([i for _, i in KNOWN_IDS])),
     data=st.binary(max_size=64),
     rx=st.integers(-(2**63), 2**63),

@@ -1,0 +1,323 @@
+"""The gateway core: raw CAN frames in, typed sensor messages stamped on the global time base out.
+
+Input ``fsd/raw/can/<bus>`` (CanFrame, every configured bus) -> `CanDecoder` (DBC + mapping from the car
+config) -> `ClockSync`, fed by the GNSS_PPS / GNSS_Time frames -> WheelSpeeds, SteeringAngle, BrakePressure,
+OpticalVelocity with ``header.stamp`` = the measurement time: ``to_global(rx_time_ns) - latency`` of the stream
+(config), never the publish time. Until the clock is synced (``clock_min_samples`` PPS samples, and a PPS
+frame within ``holdover`` of the frame) sensor frames are DROPPED and counted ``unsynced``; GnssTime is
+published from every valid GNSS_Time frame (its stamp is the labelled PPS edge itself, so it needs no sync).
+
+Commands: ``fsd/cmd/can/<bus>`` (CanCommand) -> `command()` -> `CommandEncoder` with the allow-list from the
+config -> a CanFrame handed to the injected ``send`` callable (the shell's bus writer). The handler returns no
+Zenoh output; sent, refused (by reason) and failed sends are counted. The core stays pure: ``send`` and
+``bus_health`` (bus error figures of the shell's sources, merged into ``details()``) are injected.
+
+Duplicates: a node's own raw publications come back to it through Zenoh (same session, same key and seq) in
+addition to the direct source path, so frames already seen (key, seq, rx time) are dropped and counted
+``duplicate`` (see the gateway report; a node-side ``allowed_origin=REMOTE`` would make this unnecessary).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from schemas import Header, Message, keys
+from schemas import messages as m
+from schemas.keys import Stream
+from services.common.timebase import GPS_UTC_LEAP_S, NS_PER_S, gps_ns
+from services.gateway.clocksync import ClockSync, SyncQuality
+from services.gateway.commands import CommandEncoder, CommandRefused
+from services.gateway.dbc_map import DEFAULT_DBC_PATHS, DEFAULT_MAP, GatewayConfigError, load_dbcs
+from services.gateway.decoder import CanDecoder, Decoded
+from services.runtime.core import Output, ServiceCore
+
+log = logging.getLogger("fsd.gateway")
+
+DEFAULT_LATENCY_NS = 200_000
+DEDUP_WINDOW = 4096
+SERVICE_KEYS = frozenset({"latency_ms"})  # per-stream keys of [services.gateway.streams.*] that are not mapping
+
+Sender = Callable[[m.CanFrame], bool]
+
+
+def _wheels(f: dict[str, Any]) -> Message:
+    return m.WheelSpeeds(omega=np.asarray(f["omega"], dtype=float))
+
+
+def _steering(f: dict[str, Any]) -> Message:
+    return m.SteeringAngle(angle=f["angle"])
+
+
+def _brakes(f: dict[str, Any]) -> Message:
+    return m.BrakePressure(front=f["front"], rear=f["rear"])
+
+
+def _correvit(f: dict[str, Any]) -> Message:
+    return m.OpticalVelocity(vx=f["vx"], vy=f["vy"], speed=f["speed"], angle=f["angle"])
+
+
+# stream kind -> (output stream, builder from the decoded SI fields)
+OUTPUTS: dict[str, tuple[Stream, Callable[[dict[str, Any]], Message]]] = {
+    "wheels": (keys.WHEELS, _wheels),
+    "steering": (keys.STEERING, _steering),
+    "brakes": (keys.BRAKES, _brakes),
+    "correvit": (keys.CORREVIT, _correvit),
+}
+
+
+@dataclass(frozen=True)
+class GatewaySettings:
+    """Everything the core needs from the car config (see `from_config` for the keys)."""
+
+    dbc_paths: Mapping[str, Path] = field(default_factory=lambda: dict(DEFAULT_DBC_PATHS))
+    mapping: Mapping[str, Any] = field(default_factory=lambda: DEFAULT_MAP)
+    allow_list: Sequence[str | int] | Mapping[str, Sequence[str | int]] = ()
+    latency_ns: Mapping[str, int] = field(default_factory=dict)
+    default_latency_ns: int = DEFAULT_LATENCY_NS
+    pps_latency_ns: int = 0
+    time_latency_ns: int = 0
+    clock_window: int = 60
+    clock_min_samples: int = 3
+    holdover_ns: int = 5 * NS_PER_S
+
+    @classmethod
+    def from_config(cls, config: Any) -> GatewaySettings:
+        """[interfaces.can.<bus>].dbc, [services.gateway] (latencies, clock, allow-list) and
+        [services.gateway.streams.<stream>] (the mapping; DEFAULT_MAP when absent)."""
+        buses = config.section("interfaces.can")
+        dbc_paths = {bus: config.resolve_path(f"interfaces.can.{bus}.dbc") for bus in buses}
+        g = config.section("services.gateway")
+        streams = g.get("streams") or DEFAULT_MAP
+        if not isinstance(streams, Mapping) or not all(isinstance(v, Mapping) for v in streams.values()):
+            raise GatewayConfigError("services.gateway.streams: expected one table per stream")
+        mapping = {s: {k: v for k, v in e.items() if k not in SERVICE_KEYS} for s, e in streams.items()}
+        latency = {s: _ms_to_ns(f"services.gateway.streams.{s}.latency_ms", e["latency_ms"])
+                   for s, e in streams.items() if "latency_ms" in e}
+
+        def ms(key: str, default: float) -> int:
+            return _ms_to_ns(f"services.gateway.{key}", g.get(key, default))
+
+        def positive_int(key: str, default: int) -> int:
+            v = g.get(key, default)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise GatewayConfigError(f"services.gateway.{key}: expected a positive integer, got {v!r}")
+            return v
+
+        allow = g.get("command_allow_list", [])
+        if not isinstance(allow, list | Mapping):
+            raise GatewayConfigError("services.gateway.command_allow_list: expected a list or a table of lists")
+        return cls(
+            dbc_paths=dbc_paths,
+            mapping=mapping,
+            allow_list=allow,
+            latency_ns=latency,
+            default_latency_ns=ms("latency_ms", DEFAULT_LATENCY_NS / 1e6),
+            pps_latency_ns=ms("pps_latency_ms", 0.0),
+            time_latency_ns=ms("time_latency_ms", 0.0),
+            clock_window=max(2, positive_int("clock_window", 60)),
+            clock_min_samples=positive_int("clock_min_samples", 3),
+        )
+
+
+def _ms_to_ns(key: str, v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < 1e6:
+        raise GatewayConfigError(f"{key}: expected a non-negative number of milliseconds, got {v!r}")
+    return round(v * 1e6)
+
+
+def resolve_allow_list(
+    allow: Sequence[str | int] | Mapping[str, Sequence[str | int]], dbcs: Mapping[str, Any]
+) -> dict[str, list[str | int]]:
+    """A flat list of message names applies to every bus whose DBC has the message (at least one must)."""
+    if isinstance(allow, Mapping):
+        return {bus: list(items) for bus, items in allow.items()}
+    out: dict[str, list[str | int]] = {}
+    for item in allow:
+        found = [bus for bus, db in dbcs.items() if _has_message(db, item)]
+        if not found:
+            raise GatewayConfigError(f"services.gateway.command_allow_list: {item!r} is in no DBC")
+        for bus in found:
+            out.setdefault(bus, []).append(item)
+    return out
+
+
+def _has_message(db: Any, item: str | int) -> bool:
+    try:
+        db.get_message_by_frame_id(item) if isinstance(item, int) else db.get_message_by_name(item)
+    except (KeyError, TypeError):
+        return False
+    return True
+
+
+class GatewayCore(ServiceCore):
+    name = "gateway"
+
+    def __init__(
+        self,
+        settings: GatewaySettings | None = None,
+        send: Sender | None = None,
+        bus_health: Callable[[], Mapping[str, float]] | None = None,
+    ) -> None:
+        super().__init__()
+        s = self.settings = settings or GatewaySettings()
+        dbcs = load_dbcs(s.dbc_paths)
+        self.decoder = CanDecoder(dbcs, s.mapping)
+        try:
+            self.commands = CommandEncoder(dbcs, resolve_allow_list(s.allow_list, dbcs))
+        except CommandRefused as exc:
+            raise GatewayConfigError(f"services.gateway.command_allow_list: {exc}") from None
+        self.clock = ClockSync(
+            window=s.clock_window,
+            min_samples=s.clock_min_samples,
+            pps_latency_ns=s.pps_latency_ns,
+            time_latency_ns=s.time_latency_ns,
+            holdover_ns=s.holdover_ns,
+        )
+        self._send = send
+        self._bus_health = bus_health
+        self._kind = {name: e.get("kind", name) for name, e in s.mapping.items()}
+        self._latency = {name: s.latency_ns.get(name, s.default_latency_ns) for name in s.mapping}
+        self._quality: SyncQuality = self.clock.quality()
+        self._pps_fit = False
+        self._last_pps_rx: int | None = None
+        self._recent: dict[tuple[str, int, int], None] = {}
+        self.on(keys.RAW_CAN, self._on_frame)
+        self.on(keys.CAN_COMMAND, self._on_command)
+
+    # --- frames ---------------------------------------------------------------------------------------------
+    def _on_frame(self, key: str, msg: Message) -> Sequence[Output]:
+        if not isinstance(msg, m.CanFrame):
+            self.reject("wrong_type", f"{key}: {type(msg).__name__}")
+            return ()
+        fingerprint = (key, msg.header.seq, msg.rx_time_ns)
+        if fingerprint in self._recent:
+            self.counts["duplicate"] += 1
+            return ()
+        self._recent[fingerprint] = None
+        if len(self._recent) > DEDUP_WINDOW:
+            del self._recent[next(iter(self._recent))]
+        if key.rsplit("/", 1)[-1] != msg.bus:
+            self.reject("bus_mismatch", f"frame of bus {msg.bus!r} on {key}")
+            return ()
+        d = self.decoder.decode(msg.bus, msg.arbitration_id, msg.data, msg.rx_time_ns, msg.is_extended)
+        if d is None:
+            return ()
+        kind = self._kind[d.stream]
+        if kind == "pps":
+            self.clock.on_pps(d.rx_time_ns, d.counter)
+            self._last_pps_rx = d.rx_time_ns
+            self._update_sync()
+            return ()
+        if kind == "gnss_time":
+            self.clock.on_decoded(d)
+            self._update_sync()
+            return self._gnss_time(d)
+        out = OUTPUTS.get(kind)
+        if out is None:
+            self.counts[f"unpublished.{d.stream}"] += 1
+            return ()
+        return self._sample(d, *out)
+
+    def _sample(self, d: Decoded, stream: Stream, build: Callable[[dict[str, Any]], Message]) -> Sequence[Output]:
+        if not self._synced_at(d.rx_time_ns):
+            self.counts["unsynced"] += 1
+            return ()
+        stamp = self.clock.to_global(d.rx_time_ns) - self._latency[d.stream]
+        if stamp < 0:
+            self.reject("bad_stamp", f"{d.stream}: stamp {stamp} < 0")
+            return ()
+        msg = build(d.fields)
+        msg.header = Header(stamp, 0, "")
+        self.counts[f"out.{d.stream}"] += 1
+        return [(stream.key(), msg)]
+
+    def _gnss_time(self, d: Decoded) -> Sequence[Output]:
+        f = d.fields
+        if not f.get("valid", 1):
+            self.counts["gnss_time_invalid"] += 1
+            return ()
+        try:
+            stamp = gps_ns(f["week"], f["tow_ns"])
+        except ValueError as exc:
+            self.reject("gnss_time_range", str(exc))
+            return ()
+        msg = m.GnssTime(header=Header(stamp, 0, ""), week=f["week"], tow_ns=f["tow_ns"], leap_s=GPS_UTC_LEAP_S,
+                         source="can")
+        return [(keys.GNSS_TIME.key(), msg)]
+
+    def _update_sync(self) -> None:
+        self._quality = q = self.clock.quality()
+        self._pps_fit = q.source == "pps" and q.n_samples > 0
+
+    def _synced_at(self, rx_ns: int) -> bool:
+        return (
+            self._quality.synced
+            and self._last_pps_rx is not None
+            and rx_ns - self._last_pps_rx <= self.settings.holdover_ns
+        )
+
+    def estimate_global(self, rx_ns: int) -> int:
+        """Best current global time of a receive time, for raw frame stamps: 0 before a PPS-based fit exists
+        (a coarse estimate could be 0.1-0.9 s off and then jump back, which would reorder a recording)."""
+        if not self._pps_fit:
+            return 0
+        try:
+            return max(0, self.clock.to_global(rx_ns))
+        except Exception:  # called from source threads while the worker may be resetting the fit
+            return 0
+
+    # --- commands -------------------------------------------------------------------------------------------
+    def command(self, msg: m.CanCommand) -> m.CanFrame | None:
+        """Encode an allow-listed command; None (counted under rejected.command.<reason>) when refused."""
+        try:
+            bus, ident, data = self.commands.encode({"bus": msg.bus, "message": msg.message, "signals": msg.signals})
+        except CommandRefused as exc:
+            self._refuse(exc.reason, str(exc))
+            return None
+        return m.CanFrame(header=Header(msg.header.stamp, 0, ""), bus=bus, arbitration_id=ident,
+                          is_extended=ident > 0x7FF, is_fd=False, dlc=len(data), data=data, rx_time_ns=0)
+
+    def _refuse(self, reason: str, detail: str) -> None:
+        self.reject(f"command.{reason}", detail)
+        n = self.counts[f"rejected.command.{reason}"]
+        if n == 1 or n % 1000 == 0:
+            log.warning("command refused (%d x %s): %s", n, reason, detail)
+
+    def _on_command(self, key: str, msg: Message) -> Sequence[Output]:
+        if not isinstance(msg, m.CanCommand):
+            self.reject("wrong_type", f"{key}: {type(msg).__name__}")
+            return ()
+        if key.rsplit("/", 1)[-1] != msg.bus:
+            self._refuse("bus_mismatch", f"command for bus {msg.bus!r} on {key}")
+            return ()
+        frame = self.command(msg)
+        if frame is None:
+            return ()
+        if self._send is not None and self._send(frame):
+            self.counts["command.sent"] += 1
+        else:
+            self.counts["command.send_failed"] += 1
+        return ()
+
+    # --- health ---------------------------------------------------------------------------------------------
+    def details(self) -> dict[str, float]:
+        q = self._quality
+        out = {f"can.{k}": float(v) for k, v in dict(self.decoder.counters).items()}
+        out.update({f"clock.{k}": float(v) for k, v in q.counters.items()})
+        out.update({
+            "clock.synced": float(q.synced),
+            "clock.samples": float(q.n_samples),
+            "clock.residual_rms_us": q.residual_rms_ns / 1e3,
+            "clock.drift_ppm": float(q.drift_ppm),
+            "clock.offset_s": q.offset_ns / 1e9,
+        })
+        out.update({f"command.refused.{k}": float(v) for k, v in dict(self.commands.refusals).items()})
+        if self._bus_health is not None:
+            out.update(self._bus_health())
+        return out
