@@ -93,8 +93,10 @@ def test_ins_streams_match_truth_and_rates(sim_records) -> None:
     t_g = np.array([m.header.stamp for m in g1])
     yaw = _interp(t_truth, np.unwrap([s.pose[2] for s in truth]), t_g)
     lever = config.mounting("gnss1").xyz
-    true_x = _interp(t_truth, np.array([s.pose[0] for s in truth]), t_g) + np.cos(yaw) * lever[0] - np.sin(yaw) * lever[1]
-    true_y = _interp(t_truth, np.array([s.pose[1] for s in truth]), t_g) + np.sin(yaw) * lever[0] + np.cos(yaw) * lever[1]
+    px = _interp(t_truth, np.array([s.pose[0] for s in truth]), t_g)
+    py = _interp(t_truth, np.array([s.pose[1] for s in truth]), t_g)
+    true_x = px + np.cos(yaw) * lever[0] - np.sin(yaw) * lever[1]
+    true_y = py + np.sin(yaw) * lever[0] + np.cos(yaw) * lever[1]
     horiz = np.hypot(world[:, 0] - true_x, world[:, 1] - true_y)
     std = engine.sensors.gnss_std
     assert np.sqrt(np.mean(horiz**2)) < 3 * std * math.sqrt(2)
