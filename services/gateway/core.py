@@ -30,7 +30,7 @@ import numpy as np
 from schemas import Header, Message, keys
 from schemas import messages as m
 from schemas.keys import Stream
-from services.common.timebase import GPS_UTC_LEAP_S, NS_PER_S, gps_ns
+from services.common.timebase import GPS_UTC_LEAP_S, NS_PER_S, gps_ns, unix_to_gps_ns
 from services.gateway.clocksync import ClockSync, SyncQuality
 from services.gateway.commands import CommandEncoder, CommandRefused
 from services.gateway.dbc_map import DEFAULT_DBC_PATHS, DEFAULT_MAP, GatewayConfigError, load_dbcs
@@ -263,14 +263,15 @@ class GatewayCore(ServiceCore):
         )
 
     def estimate_global(self, rx_ns: int) -> int:
-        """Best current global time of a receive time, for raw frame stamps: 0 before a PPS-based fit exists
-        (a coarse estimate could be 0.1-0.9 s off and then jump back, which would reorder a recording)."""
-        if not self._pps_fit:
-            return 0
-        try:
-            return max(0, self.clock.to_global(rx_ns))
-        except Exception:  # called from source threads while the worker may be resetting the fit
-            return 0
+        """Best current global time of a receive time, for raw frame stamps. Before a PPS-based fit exists the
+        host clock is read as Unix time (what a DCU without PTP runs): coarse, possibly a fraction of a second
+        off, but in the right place of a recording rather than at the GPS epoch. Typed messages never use it."""
+        if self._pps_fit:
+            try:
+                return max(0, self.clock.to_global(rx_ns))
+            except Exception:  # called from source threads while the worker may be resetting the fit
+                pass
+        return max(0, unix_to_gps_ns(rx_ns))
 
     # --- commands -------------------------------------------------------------------------------------------
     def command(self, msg: m.CanCommand) -> m.CanFrame | None:

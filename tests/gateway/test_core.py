@@ -9,7 +9,7 @@ import pytest
 
 from schemas import Header, decode, encode, keys
 from schemas import messages as m
-from services.common.timebase import NS_PER_S, SIM_EPOCH_NS
+from services.common.timebase import NS_PER_S, SIM_EPOCH_NS, unix_to_gps_ns
 from services.gateway.core import GatewayCore, GatewaySettings
 from services.gateway.dbc_map import GatewayConfigError
 from services.gateway.decoder import frame_crc
@@ -97,7 +97,9 @@ def test_unsynced_frames_dropped_and_counted(run):
     no_pps = [(k, f) for k, f in can_frames(d.frames) if f.arbitration_id != 0x010]
     outs2 = [o for k, f in no_pps for o in core2.handle(k, f)]
     assert {k for k, _ in outs2} == {keys.GNSS_TIME.key()}
-    assert core2.details()["clock.synced"] == 0.0 and core2.estimate_global(10**18) == 0
+    assert core2.details()["clock.synced"] == 0.0
+    # raw frame stamps before a fit: the host clock read as Unix time
+    assert core2.estimate_global(10**18) == unix_to_gps_ns(10**18)
 
 
 def test_bad_inputs_counted_never_raise():
