@@ -135,3 +135,18 @@ def test_gateway_streams_match_truth_with_measurement_stamps(sim_records) -> Non
     speed = np.array([c.speed for c in corr])
     rel = (speed - np.abs(vx))[vx > 2.0] / np.abs(vx[vx > 2.0])
     assert np.std(rel) < 2 * config.get("noise.correvit.speed_rel", float) + 0.002
+
+
+def test_fsd_process_twice_gives_identical_bytes(tmp_path) -> None:
+    src = tmp_path / "sim.mcap"
+    subprocess.run([PY, "-m", "services.cli.main", "sim", "--track", "acceleration", "--no-lidar", "--seed", "5",
+                    "--quiet", "-o", str(src)], check=True, capture_output=True, timeout=300)
+    outs = []
+    for service in ("ins", "ins", "gateway", "gateway"):
+        out = tmp_path / f"{service}{len(outs)}.mcap"
+        subprocess.run([PY, "-m", "services.cli.main", "process", service, str(src), "-o", str(out)], check=True,
+                       capture_output=True, timeout=300)
+        outs.append(out.read_bytes())
+    assert outs[0] == outs[1] and outs[2] == outs[3]
+    imu = [r for r in read_records(tmp_path / "ins0.mcap") if r.key == keys.IMU.key()]
+    assert len(imu) > 5000  # a real output, not an empty file twice
