@@ -16,6 +16,7 @@ from schemas import decode, keys
 from services.common.geodesy import EnuFrame
 from services.gateway.service import build as build_gateway
 from services.ins.service import build as build_ins
+from services.recorder.mcap_io import read_records
 from services.runtime import carconfig
 from services.runtime.harness import drive
 from services.sim.cli import load_track
