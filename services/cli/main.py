@@ -7,6 +7,7 @@ import sys
 
 from services.cli import bench_cmds, decode_cmds, run_cmd, service_cmds, transport_cmds
 from services.sim import cli as sim_cli
+from services.slam import cli as slam_cli
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -18,6 +19,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     run_cmd.register(sub)
     sim_cli.register(sub)
+    slam_cli.register(sub)
     service_cmds.register(sub)
     transport_cmds.register(sub)
     bench_cmds.register(sub)

@@ -1,0 +1,242 @@
+"""The SLAM core: estimator states + cone detections in, cone map + corrected pose out.
+
+Inputs: fsd/state (VehicleState, buffered a couple of seconds) and fsd/perception/cones (Cones in body at the
+scan stamp). Each scan is a keyframe (except at standstill); its pose in the estimator's frame is interpolated
+from the buffered states, and the relative pose between consecutive keyframe states is the odometry.
+
+Odometry noise (an approximation, see `odometry_noise`): the EKF's marginal covariances of two states are
+strongly correlated, so the covariance of their relative pose cannot be recovered from them. The relative
+motion is the integral of the body velocity over the interval, so we take the EKF's velocity/yaw-rate
+covariance times dt^2, plus a floor and a part proportional to the distance and angle driven (unmodelled slip,
+speed-scale and yaw-rate bias). Consecutive factors are treated as independent.
+
+In mapping mode every `abs_prior_every`-th keyframe also gets the estimator's absolute pose as a weak prior
+(its covariance inflated, since GNSS errors are correlated in time): it bounds the drift of the chain before
+the loop closes and keeps the map in enu, the frame the estimator fuses the SLAM pose in.
+
+Modes: mapping (iSAM2 graph, `Mapper`) until the first loop closure plus a margin, then the map is frozen and
+the core localises against it (`Localiser`); with a map given at start (skidpad, acceleration) it localises
+from the first scan. Outputs: fsd/slam/pose (Pose2D, every scan, in the map frame; in mapping mode that is
+enu as the estimator has it) and fsd/slam/map (ConeMap, every `map_publish_every` scans and
+at the freeze).
+"""
+
+from __future__ import annotations
+
+import bisect
+from collections.abc import Sequence
+
+import numpy as np
+
+from schemas import Header, Message, keys
+from schemas.messages import ConeMap, Cones, Pose2D, VehicleState
+from services.runtime.core import Output, ServiceCore
+from services.slam.config import SlamConfig
+from services.slam.geometry import between, compose, interpolate_pose
+from services.slam.localisation import Localiser
+from services.slam.mapping import Mapper, Scan
+
+MIN_RANGE_M = 0.3
+
+
+def odometry_noise(cfg: SlamConfig, delta: np.ndarray, dt_s: float, state_cov: np.ndarray) -> np.ndarray:
+    """Covariance of a relative pose (dx, dy, dtheta) between two keyframe states (module docstring)."""
+    dist = float(np.hypot(delta[0], delta[1]))
+    sig_t = cfg.odom_floor_m + cfg.odom_sigma_per_m * dist
+    sig_r = cfg.odom_floor_rad + cfg.odom_rad_per_rad * abs(float(delta[2])) + cfg.odom_rad_per_m * dist
+    q = np.diag([sig_t**2, sig_t**2, sig_r**2])
+    cv = np.asarray(state_cov, float)[3:6, 3:6]
+    if np.all(np.isfinite(cv)):
+        q = q + dt_s * dt_s * 0.5 * (cv + cv.T)
+    return q
+
+
+class StateBuffer:
+    """Recent estimator states by stamp; pose at any stamp inside (interpolated) or just after (extrapolated)."""
+
+    def __init__(self, keep_s: float, max_extrapolation_s: float) -> None:
+        self.keep_ns = int(keep_s * 1e9)
+        self.max_extra_ns = int(max_extrapolation_s * 1e9)
+        self.stamps: list[int] = []
+        self.states: list[np.ndarray] = []
+        self.covs: list[np.ndarray] = []
+
+    def add(self, stamp: int, x: np.ndarray, cov: np.ndarray) -> bool:
+        if self.stamps and stamp <= self.stamps[-1]:
+            return False
+        self.stamps.append(stamp)
+        self.states.append(np.asarray(x, float))
+        self.covs.append(np.asarray(cov, float))
+        cut = bisect.bisect_left(self.stamps, stamp - self.keep_ns)
+        if cut > 0:
+            del self.stamps[:cut], self.states[:cut], self.covs[:cut]
+        return True
+
+    def at(self, stamp: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """(pose (3,), cov (6, 6)) at `stamp`, or None when the buffer does not cover it."""
+        if not self.stamps or stamp < self.stamps[0]:
+            return None
+        i = bisect.bisect_left(self.stamps, stamp)
+        if i == len(self.stamps):
+            dt_ns = stamp - self.stamps[-1]
+            if dt_ns > self.max_extra_ns:
+                return None
+            x = self.states[-1]
+            dt = dt_ns * 1e-9
+            d = np.array([x[3] * dt, x[4] * dt, x[5] * dt])
+            return compose(x[:3], d), self.covs[-1]
+        if self.stamps[i] == stamp:
+            return self.states[i][:3].copy(), self.covs[i]
+        t0, t1 = self.stamps[i - 1], self.stamps[i]
+        f = (stamp - t0) / (t1 - t0)
+        return interpolate_pose(self.states[i - 1][:3], self.states[i][:3], f), self.covs[i]
+
+
+def scan_from(msg: Cones, max_range_m: float) -> Scan:
+    """Validate a Cones message (ValueError for inconsistent shapes); keep the finite, valid detections in range."""
+    n = len(msg.xy)
+    if msg.cov.shape != (n, 2, 2) or msg.colour.shape != (n,) or msg.colour_confidence.shape != (n,):
+        raise ValueError(f"{n} detections but cov {msg.cov.shape}, colour {msg.colour.shape}, "
+                         f"confidence {msg.colour_confidence.shape}")
+    r = np.hypot(msg.xy[:, 0], msg.xy[:, 1]) if n else np.zeros(0)
+    ok = (np.isfinite(msg.xy).all(1) & np.isfinite(msg.cov).all((1, 2)) & (r >= MIN_RANGE_M) & (r <= max_range_m)
+          & (msg.cov[:, 0, 0] > 0) & (msg.cov[:, 1, 1] > 0)
+          & (msg.cov[:, 0, 0] * msg.cov[:, 1, 1] > msg.cov[:, 0, 1] * msg.cov[:, 1, 0]))
+    return Scan(msg.header.stamp, msg.xy[ok].astype(float), msg.cov[ok].astype(float),
+                msg.colour[ok].astype(np.uint8), np.clip(msg.colour_confidence[ok].astype(float), 0.0, 1.0))
+
+
+class SlamCore(ServiceCore):
+    name = "slam"
+
+    def __init__(self, cfg: SlamConfig | None = None, cone_map: ConeMap | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg or SlamConfig()
+        self.states = StateBuffer(self.cfg.state_buffer_s, self.cfg.max_extrapolation_s)
+        self.mapper: Mapper | None = None if cone_map is not None else Mapper(self.cfg)
+        self.localiser: Localiser | None = Localiser(cone_map, self.cfg) if cone_map is not None else None
+        self.frozen_map: ConeMap | None = cone_map
+        self._kf: tuple[int, np.ndarray] | None = None  # (stamp, state pose) of the last keyframe
+        self.scans = 0
+        self.pose = np.zeros(3)
+        self.pose_cov = np.eye(3)
+        self.on(keys.STATE, self._on_state)
+        self.on(keys.CONES, self._on_cones)
+
+    @property
+    def mode(self) -> str:
+        return "localisation" if self.localiser is not None else "mapping"
+
+    # --- inputs ---------------------------------------------------------------------------------------------
+    def _on_state(self, key: str, msg: Message) -> Sequence[Output]:
+        assert isinstance(msg, VehicleState)
+        if not (np.all(np.isfinite(msg.x[:3])) and np.all(np.isfinite(msg.cov[:3, :3]))):
+            self.reject("state_not_finite")
+        elif not self.states.add(msg.header.stamp, msg.x, msg.cov):
+            self.reject("state_out_of_order", f"stamp {msg.header.stamp}")
+        return ()
+
+    def _on_cones(self, key: str, msg: Message) -> Sequence[Output]:
+        assert isinstance(msg, Cones)
+        try:
+            scan = scan_from(msg, self.cfg.max_range_m)
+        except ValueError as e:
+            self.reject("bad_cones", str(e))
+            return ()
+        self.counts["dropped_detections"] += len(msg.xy) - len(scan)
+        st = self.states.at(scan.stamp)
+        if st is None:
+            self.reject("no_state", f"no estimator state around scan stamp {scan.stamp}")
+            return ()
+        state_pose, state_cov = st
+        self.scans += 1
+        out: list[Output] = []
+        if self._kf is None:
+            self._first(scan, state_pose, state_cov)
+        else:
+            self._next(scan, state_pose, state_cov, out)
+        hdr = Header(scan.stamp)
+        out.append((keys.SLAM_POSE.key(), Pose2D(header=hdr, pose=self.pose.copy(), cov=self.pose_cov.copy())))
+        if self.scans % self.cfg.map_publish_every == 0 and not any(k == keys.SLAM_MAP.key() for k, _ in out):
+            out.append((keys.SLAM_MAP.key(), self._map_msg(scan.stamp)))
+        return out
+
+    def _first(self, scan: Scan, pose: np.ndarray, cov6: np.ndarray) -> None:
+        cov = 0.5 * (cov6[:3, :3] + cov6[:3, :3].T)
+        if self.mapper is not None:
+            self.mapper.start(pose, cov, scan)
+            self.pose, self.pose_cov = self.mapper.pose, self.mapper.cov
+        else:
+            assert self.localiser is not None
+            c = self.cfg
+            self.localiser.reset(pose, cov + np.diag([c.gate_floor_m**2, c.gate_floor_m**2, c.gate_floor_rad**2]))
+            self.localiser.relocalise(scan, c.loop_search_m)
+            self.localiser.update(scan)
+            self.pose, self.pose_cov = self.localiser.pose, self.localiser.cov
+        self._kf = (scan.stamp, pose)
+
+    def _next(self, scan: Scan, pose: np.ndarray, cov6: np.ndarray, out: list[Output]) -> None:
+        assert self._kf is not None
+        t_kf, pose_kf = self._kf
+        delta = between(pose_kf, pose)
+        q = odometry_noise(self.cfg, delta, (scan.stamp - t_kf) * 1e-9, cov6)
+        if self.localiser is None:
+            assert self.mapper is not None
+            if np.hypot(delta[0], delta[1]) < self.cfg.keyframe_min_m and abs(delta[2]) < self.cfg.keyframe_min_rad:
+                self.pose, self.pose_cov = compose(self.mapper.pose, delta), self.mapper.cov + q
+                return
+            cov3 = 0.5 * (cov6[:3, :3] + cov6[:3, :3].T)
+            self.mapper.step(delta, q, scan, (pose, cov3))
+            self.pose, self.pose_cov = self.mapper.pose, self.mapper.cov
+            if self.mapper.ready_to_freeze:
+                out.append((keys.SLAM_MAP.key(), self.freeze(scan.stamp)))
+        else:
+            assert self.localiser is not None
+            self.localiser.step(delta, q, scan)
+            self.pose, self.pose_cov = self.localiser.pose, self.localiser.cov
+        self._kf = (scan.stamp, pose)
+
+    # --- modes and output -----------------------------------------------------------------------------------
+    def freeze(self, stamp: int = 0) -> ConeMap:
+        """End mapping now: polish the graph, keep landmarks seen often enough, localise from here on."""
+        if self.localiser is not None:
+            assert self.frozen_map is not None
+            return self.frozen_map
+        assert self.mapper is not None
+        cone_map = self.mapper.freeze()
+        cone_map.header = Header(stamp)
+        self.frozen_map = cone_map
+        self.localiser = Localiser(cone_map, self.cfg)
+        self.localiser.reset(self.mapper.pose, self.mapper.cov)
+        self.pose, self.pose_cov = self.mapper.pose, self.mapper.cov
+        self.counts["frozen"] += 1
+        return cone_map
+
+    def current_map(self) -> ConeMap:
+        if self.localiser is not None:
+            return self.localiser.cone_map()
+        assert self.mapper is not None
+        return self.mapper.cone_map(with_cov=False, min_sightings=self.cfg.min_sightings)
+
+    def _map_msg(self, stamp: int) -> ConeMap:
+        m = self.current_map()
+        m.header = Header(stamp)
+        return m
+
+    def details(self) -> dict[str, float]:
+        d = {"localising": float(self.localiser is not None), "scans": float(self.scans)}
+        if self.mapper is not None:
+            d |= {"landmarks": float(self.mapper.graph.n_landmarks), "tentatives": float(len(self.mapper.tentatives)),
+                  "loops": float(self.mapper.loops)}
+        if self.localiser is not None:
+            d |= {"map_cones": float(len(self.localiser.map.xy)), "matched": float(self.localiser.matched)}
+        return d
+
+    def close(self) -> Sequence[Output]:
+        if self._kf is None:
+            return ()
+        m = self.mapper.cone_map(with_cov=True, min_sightings=self.cfg.min_sightings) \
+            if self.localiser is None and self.mapper is not None else self.current_map()
+        m.header = Header(self._kf[0])
+        return [(keys.SLAM_MAP.key(), m)]
+

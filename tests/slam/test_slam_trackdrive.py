@@ -1,0 +1,93 @@
+"""SLAM on the simulated trackdrive (3 laps): mapping lap, loop closure, frozen map, localisation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from schemas import decode, encode, keys
+from schemas.messages import ConeMap
+from services.sim.track_builtin import builtin_track
+from services.slam.core import SlamCore
+from services.slam.eval import align_map, evaluate_slam, pose_rmse
+from services.slam.graph import landmarks_of
+from services.slam.simdrive import DriveNoise, run_core, simulate
+
+LAPS = 3
+
+
+@pytest.fixture(scope="module")
+def run():
+    drive = simulate(builtin_track("trackdrive"), LAPS, DriveNoise(seed=3))
+    core = SlamCore()
+    result = run_core(core, drive)
+    report = evaluate_slam(core.current_map(), (drive.cones_xy, drive.cones_colour), result.poses,
+                           drive.true_poses, result.update_s, drive.true_sightings)
+    return drive, core, result, report
+
+
+def test_map_accuracy_and_completeness(run):
+    drive, _, _, rep = run
+    assert rep["map_rmse_m"] <= 0.15
+    assert rep["landmarks_missed"] == 0
+    assert rep["landmarks_false"] == 0
+    assert rep["landmarks_matched"] == int((drive.true_sightings >= 3).sum())
+    assert rep["colour_errors"] == 0
+
+
+def test_loop_closed_once_then_frozen_before_lap_two(run):
+    drive, core, result, _ = run
+    assert core.mapper.loops == 1
+    assert core.counts["frozen"] == 1
+    first_loc = int(np.argmax(result.localising))
+    assert result.localising[first_loc:].all()
+    # froze after one full lap, back near the start (start pose 6 m before the line, 15 m margin past closure)
+    assert drive.scan_laps[first_loc] <= 1
+    assert np.hypot(*(drive.true_poses[first_loc, :2] - drive.true_poses[0, :2])) < 30.0
+    step = np.hypot(*np.diff(drive.true_poses[:, :2], axis=0).T)
+    lap_len = step[drive.scan_laps[1:] == 1].sum()
+    assert step[:first_loc].sum() > lap_len  # the whole first lap was mapped
+
+
+def test_pose_better_than_state_input(run):
+    drive, core, result, rep = run
+    assert not np.isnan(result.poses).any()
+    state = pose_rmse(drive.state_poses, drive.true_poses)  # the state's own best rigid fit: favours it
+    assert rep["pose_rmse_m"] < state
+    r, t, _ = align_map(core.current_map().xy, drive.cones_xy)
+    later = drive.scan_laps >= 2
+    err = np.hypot(*(result.poses[later, :2] @ r.T + t - drive.true_poses[later, :2]).T)
+    assert np.sqrt((err**2).mean()) < 0.15 < state
+
+
+def test_heading_tracks_truth_in_localisation(run):
+    drive, _, result, _ = run
+    sel = result.localising
+    dth = np.angle(np.exp(1j * (result.poses[sel, 2] - drive.true_poses[sel, 2])))
+    assert np.degrees(np.sqrt((dth**2).mean())) < 1.0
+
+
+def test_published_map_is_the_frozen_map_and_encodes(run):
+    _, core, result, _ = run
+    last = result.maps[-1]
+    frozen = core.frozen_map
+    np.testing.assert_array_equal(last.ids, frozen.ids)
+    np.testing.assert_allclose(last.xy, frozen.xy)
+    assert (last.sightings >= frozen.sightings).all()  # localisation keeps counting
+    back = decode(keys.SLAM_MAP.key(), encode(last))
+    assert isinstance(back, ConeMap)
+    np.testing.assert_array_equal(back.colour, last.colour)
+    eig = np.linalg.eigvalsh(frozen.cov)
+    assert (eig > 0).all() and np.sqrt(eig.max()) < 0.2  # marginal covariances from iSAM2
+
+
+def test_isam2_agrees_with_batch_levenberg_marquardt(run):
+    drive, core, _, rep = run
+    g = core.mapper.graph
+    frozen = core.frozen_map
+    batch = landmarks_of(g.batch_solve(), g.n_landmarks)[frozen.ids]
+    assert np.abs(batch - frozen.xy).max() < 0.05
+    r, t, pairs = align_map(batch, drive.cones_xy)
+    i, j = np.array(pairs).T
+    batch_rmse = np.sqrt(((batch[i] @ r.T + t - drive.cones_xy[j]) ** 2).sum(1).mean())
+    assert abs(batch_rmse - rep["map_rmse_m"]) < 0.005
