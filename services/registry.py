@@ -19,6 +19,7 @@ BUILDERS: dict[str, str] = {
     "sim": "services.sim.service:build",
     "gateway": "services.gateway.service:build",
     "ins": "services.ins.service:build",
+    "lidar": "services.lidar.service:build",
     "slam": "services.slam.service:build",
 }
 

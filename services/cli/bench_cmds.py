@@ -9,6 +9,7 @@ BENCHES = {
     "transport": "services.bench.transport",
     "gateway": "services.bench.gateway",
     "ins": "services.bench.ins",
+    "lidar": "services.bench.lidar",
     "slam": "services.bench.slam",
     "lidar_sim": "services.bench.lidar_sim",
 }

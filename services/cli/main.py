@@ -5,9 +5,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from services.cli import bench_cmds, decode_cmds, run_cmd, service_cmds, transport_cmds
+from services.cli import bench_cmds, calibrate_cmds, decode_cmds, run_cmd, service_cmds, transport_cmds
 from services.sim import cli as sim_cli
 from services.slam import cli as slam_cli
+from services.viewer import cli as viewer_cli
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -20,6 +21,8 @@ def build_parser() -> argparse.ArgumentParser:
     run_cmd.register(sub)
     sim_cli.register(sub)
     slam_cli.register(sub)
+    viewer_cli.register(sub)
+    calibrate_cmds.register(sub)
     service_cmds.register(sub)
     transport_cmds.register(sub)
     bench_cmds.register(sub)

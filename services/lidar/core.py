@@ -1,0 +1,201 @@
+"""The lidar service's pure core: Ouster packets (+ states) in, cones / obstacle points / odometry / IMU out.
+
+Inputs: RAW_OUSTER_META (SensorMetadata; or a metadata file from the settings), RAW_OUSTER_LIDAR and
+RAW_OUSTER_IMU (RawPacket, header.stamp = receive time on the global base), STATE or TRUTH_STATE (for motion
+correction, per `settings.motion`). A scan is processed as soon as its window's last column arrives (or when a
+newer frame starts, if that packet was lost). Its stamp is the time of its newest column on the global base
+(`timing.ClockMap`); cones are in body at that stamp. Bad input is rejected and counted, never raised:
+no_metadata, bad_metadata, bad_packet (size, type), bad_imu_packet, bad_state; invalid or missing columns and
+CRC errors are counted by the scan assembler (details()).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from schemas import Header, Message, keys
+from schemas import messages as m
+from services.lidar.motion import ColumnMotion, PoseBuffer, column_motion
+from services.lidar.odometry import KissOdometry
+from services.lidar.ouster_meta import MetadataError, SensorInfo
+from services.lidar.ouster_packets import PacketError, PacketFormat, decode_imu_packet, decode_lidar_packet
+from services.lidar.ouster_scan import LidarScan, ScanAssembler
+from services.lidar.pipeline import ConePipeline, ScanCones
+from services.lidar.settings import LidarSettings
+from services.lidar.timing import ClockMap
+from services.runtime.core import Output, ServiceCore
+
+CONES_KEY = keys.CONES.key()
+OBSTACLES_KEY = keys.LIDAR_OBSTACLES.key()
+ODOMETRY_KEY = keys.LIDAR_ODOMETRY.key()
+IMU_KEY = keys.LIDAR_IMU.key()
+
+
+class LidarCore(ServiceCore):
+    name = "lidar"
+
+    def __init__(self, settings: LidarSettings, metadata_json: str | None = None) -> None:
+        super().__init__()
+        self.settings = settings
+        self.clock = ClockMap(settings.clock)
+        self.poses = PoseBuffer()
+        self.info: SensorInfo | None = None
+        self._meta_text: str | None = None
+        self.scans = 0
+        self.last_cones = 0
+        self._odo_prev: int | None = None
+        self._odo = KissOdometry(settings.odometry) if settings.odometry.enabled else None
+        if metadata_json is None and settings.metadata_path is not None:
+            metadata_json = settings.metadata_path.read_text()
+        if metadata_json is not None:
+            self._set_metadata(metadata_json)
+            if self.info is None:
+                raise MetadataError("<file>", self.last_error)
+        self.on(keys.RAW_OUSTER_META, self._on_meta)
+        self.on(keys.RAW_OUSTER_LIDAR, self._on_lidar)
+        self.on(keys.RAW_OUSTER_IMU, self._on_imu)
+        if settings.motion == "state":
+            self.on(keys.STATE, self._on_state)
+        elif settings.motion == "truth":
+            self.on(keys.TRUTH_STATE, self._on_state)
+
+    # --- metadata --------------------------------------------------------------------------------------------
+    def _set_metadata(self, text: str) -> None:
+        if text == self._meta_text:
+            return
+        try:
+            info = SensorInfo.from_json(text)
+            fmt = PacketFormat(info)
+        except (MetadataError, PacketError) as e:
+            self.reject("bad_metadata", str(e))
+            return
+        s = self.settings
+        self._meta_text, self.info, self.format = text, info, fmt
+        self.assembler = ScanAssembler(info)
+        self.pipeline = ConePipeline(info, s.mount_xyz, s.mount_rotation, s.ground_z, s.pipeline)
+        self._last_col = info.column_window[1]
+        self._expected_cols = int(info.window_mask().sum())
+        imu_rot = s.mount_rotation @ info.imu_to_sensor_transform[:3, :3]
+        self._imu_rot = imu_rot  # IMU axes in body
+
+    def _on_meta(self, key: str, msg: Message) -> Sequence[Output]:
+        self._set_metadata(msg.json)
+        return ()
+
+    # --- states ----------------------------------------------------------------------------------------------
+    def _on_state(self, key: str, msg: Message) -> Sequence[Output]:
+        if isinstance(msg, m.VehicleState):
+            x, y, th, vx, vy, r = (float(v) for v in msg.x)
+        else:
+            x, y, th = (float(v) for v in msg.pose)
+            vx, vy, r = float(msg.vel[0]), float(msg.vel[1]), float(msg.yaw_rate)
+        try:
+            self.poses.add(msg.header.stamp, x, y, th, vx, vy, r)
+        except ValueError as e:
+            self.reject("bad_state", str(e))
+        return ()
+
+    # --- IMU -------------------------------------------------------------------------------------------------
+    def _on_imu(self, key: str, msg: Message) -> Sequence[Output]:
+        if self.info is None:
+            self.reject("no_metadata", "IMU packet before the sensor metadata")
+            return ()
+        try:
+            imu = decode_imu_packet(msg.data)
+        except PacketError as e:
+            self.reject("bad_imu_packet", str(e))
+            return ()
+        self.clock.observe(msg.header.stamp, imu.sys_timestamp_ns)
+        stamp = int(self.clock.to_global(imu.gyro_timestamp_ns))
+        if stamp <= 0:
+            self.reject("bad_imu_packet", "IMU timestamp before the clock's zero")
+            return ()
+        out = m.Imu(header=Header(stamp, frame="body"), accel=self._imu_rot @ imu.accel,
+                    gyro=self._imu_rot @ imu.gyro, mag=np.full(3, np.nan), temperature=float("nan"))
+        return [(IMU_KEY, out)]
+
+    # --- lidar -----------------------------------------------------------------------------------------------
+    def _on_lidar(self, key: str, msg: Message) -> Sequence[Output]:
+        if self.info is None:
+            self.reject("no_metadata", "lidar packet before the sensor metadata")
+            return ()
+        try:
+            block = decode_lidar_packet(msg.data, self.format)
+        except PacketError as e:
+            self.reject("bad_packet", str(e))
+            return ()
+        if block.valid.any():
+            self.clock.observe(msg.header.stamp, int(block.timestamp[block.valid].max()))
+        scans = self.assembler.add(block)
+        if block.valid.any() and np.any(block.measurement_id[block.valid] == self._last_col):
+            last = self.assembler.flush()
+            if last is not None:
+                scans.append(last)
+        out: list[Output] = []
+        for scan in scans:
+            out.extend(self.process_scan(scan))
+        return out
+
+    def close(self) -> Sequence[Output]:
+        if self.info is None:
+            return ()
+        scan = self.assembler.flush()
+        return self.process_scan(scan) if scan is not None else ()
+
+    def _motion(self, times: np.ndarray, t_ref: int) -> ColumnMotion | None:
+        if self.settings.motion == "none":
+            return None
+        valid = times > 0
+        poses = self.poses.poses(np.append(times[valid], t_ref))
+        if poses is None:
+            self.counts["motion_uncorrected"] += 1
+            return None
+        full = np.repeat(poses[-1:], len(times), axis=0)
+        full[valid] = poses[:-1]
+        return column_motion(full, poses[-1])
+
+    def process_scan(self, scan: LidarScan) -> list[Output]:
+        """One assembled scan -> its outputs (CONES, LIDAR_OBSTACLES, LIDAR_ODOMETRY)."""
+        s = self.settings
+        if int(scan.valid.sum()) < s.min_columns * self._expected_cols:
+            self.counts["dropped_incomplete_scans"] += 1
+            return []
+        times = self.clock.to_global(scan.timestamp)
+        times = np.where(scan.valid, times, 0)
+        t_ref = int(times.max())
+        res = self.pipeline.process(scan.range, scan.reflectivity, self._motion(times, t_ref))
+        self.scans += 1
+        self.last_cones = len(res.xy)
+        out: list[Output] = [(CONES_KEY, self._cones_msg(res, t_ref))]
+        if s.obstacles_every > 0:
+            out.append((OBSTACLES_KEY, self._obstacles_msg(res, times, t_ref)))
+        if self._odo is not None:
+            step = self._odo.step(res.obstacles)
+            if step is not None and self._odo_prev is not None:
+                out.append((ODOMETRY_KEY, m.LidarOdometry(header=Header(t_ref, frame="body"),
+                                                          stamp_from=self._odo_prev, delta=step.delta,
+                                                          cov=step.cov)))
+            self._odo_prev = t_ref
+        return out
+
+    @staticmethod
+    def _cones_msg(res: ScanCones, stamp: int) -> m.Cones:
+        return m.Cones(header=Header(stamp, frame="body"), xy=res.xy, cov=res.cov, colour=res.colour,
+                       colour_confidence=res.confidence, points=res.points)
+
+    def _obstacles_msg(self, res: ScanCones, times: np.ndarray, stamp: int) -> m.PointCloud:
+        k = slice(None, None, self.settings.obstacles_every)
+        return m.PointCloud(header=Header(stamp, frame="body"), xyz=res.obstacles[k].astype(np.float32),
+                            intensity=res.obstacle_refl[k].astype(np.float32),
+                            ring=res.obstacle_ring[k].astype(np.uint16),
+                            time_offset_ns=(times[res.obstacle_col[k]] - stamp).astype(np.int64))
+
+    def details(self) -> dict[str, float]:
+        d: dict[str, float] = {"scans": float(self.scans), "cones_last_scan": float(self.last_cones)}
+        if self.info is not None:
+            d.update({f"scan.{k}": float(v) for k, v in self.assembler.counters.items()})
+        if self.clock.ready:
+            d["clock_offset_s"] = self.clock.offset_ns / 1e9
+        return d

@@ -1,0 +1,90 @@
+"""The lidar service's settings: [services.lidar] of the car config (every key optional)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from services.lidar.cluster import ClusterParams
+from services.lidar.colour import ColourParams, default_classes
+from services.lidar.cone_model import ConeCheck, PositionNoise
+from services.lidar.ground import GroundParams
+from services.lidar.motion import MOTION_SOURCES
+from services.lidar.odometry import OdometryParams
+from services.lidar.pipeline import PipelineParams
+from services.lidar.timing import NS_PER_S, ClockParams
+from services.runtime.carconfig import CarConfig, ConfigError
+
+SECTION = "services.lidar"
+
+
+@dataclass(frozen=True, eq=False)
+class LidarSettings:
+    mount_xyz: np.ndarray
+    mount_rotation: np.ndarray
+    ground_z: float
+    pipeline: PipelineParams = field(default_factory=PipelineParams)
+    clock: ClockParams = field(default_factory=ClockParams)
+    odometry: OdometryParams = field(default_factory=OdometryParams)
+    motion: str = "state"
+    metadata_path: Path | None = None
+    obstacles_every: int = 4  # publish every n-th non-ground point on LIDAR_OBSTACLES (0: none)
+    min_columns: float = 0.5  # a scan with fewer received columns (fraction of the window) is dropped
+
+    def __post_init__(self) -> None:
+        if self.motion not in MOTION_SOURCES:
+            raise ValueError(f"motion source {self.motion!r} not one of {', '.join(MOTION_SOURCES)}")
+
+
+def _params(cfg: CarConfig, key: str, cls: type, default: object) -> object:
+    table = cfg.section(f"{SECTION}.{key}")
+    try:
+        return replace(default, **table) if table else default
+    except TypeError as e:
+        raise ConfigError(f"{SECTION}.{key}", str(e)) from None
+
+
+def from_config(cfg: CarConfig, **overrides: object) -> LidarSettings:
+    """[services.lidar] keys: motion, metadata, obstacles_every, min_columns, clock (mode, window_s,
+    min_latency_ms), odometry (enabled, voxel_m, ...), and the pipeline tables ground, cluster, check,
+    noise, colour (blue, yellow, orange, white, black reflectivities; sigma_log, min_confidence, ...)."""
+    m = cfg.mounting("lidar")
+    ground_z = float(cfg.cad_to_body([0.0, 0.0, cfg.get("vehicle.ground_cad_z", float)])[2])
+    s = cfg.section(SECTION)
+    clock_t = dict(cfg.section(f"{SECTION}.clock"))
+    mode = clock_t.pop("mode", "receive")
+    clock = ClockParams(mode=mode, window_s=float(clock_t.pop("window_s", 2.0)),
+                        min_latency_ns=round(float(clock_t.pop("min_latency_ms", 0.0)) * 1e6))
+    if mode == "fixed":
+        clock = replace(clock, offset_ns=round(cfg.get("clocks.ouster_offset_s", float, 0.0) * NS_PER_S),
+                        drift_ppm=cfg.get("clocks.ouster_drift_ppm", float, 0.0))
+    if clock_t:
+        raise ConfigError(f"{SECTION}.clock", f"unknown keys {sorted(clock_t)}")
+    colour_t = dict(cfg.section(f"{SECTION}.colour"))
+    levels = {k: float(colour_t.pop(k)) for k in ("blue", "yellow", "orange", "white", "black") if k in colour_t}
+    try:
+        colour = ColourParams(classes=default_classes(**levels), **colour_t)
+    except TypeError as e:
+        raise ConfigError(f"{SECTION}.colour", str(e)) from None
+    pipe = PipelineParams(
+        max_range_m=float(s.get("max_range_m", 40.0)),
+        ground=_params(cfg, "ground", GroundParams, GroundParams()),
+        cluster=_params(cfg, "cluster", ClusterParams, ClusterParams()),
+        check=_params(cfg, "check", ConeCheck, ConeCheck()),
+        noise=_params(cfg, "noise", PositionNoise,
+                      PositionNoise(range_std_m=cfg.get("noise.lidar.range_std_m", float, 0.015))),
+        colour=colour)
+    odo = _params(cfg, "odometry", OdometryParams, OdometryParams())
+    meta = s.get("metadata", "")
+    kwargs: dict = dict(mount_xyz=m.xyz.copy(), mount_rotation=m.rotation.copy(), ground_z=ground_z,
+                        pipeline=pipe, clock=clock, odometry=odo, motion=str(s.get("motion", "state")),
+                        metadata_path=cfg.resolve_path(f"{SECTION}.metadata") if meta else None,
+                        obstacles_every=int(s.get("obstacles_every", 4)),
+                        min_columns=float(s.get("min_columns", 0.5)))
+    kwargs.update(overrides)
+    try:
+        return LidarSettings(**kwargs)
+    except ValueError as e:
+        raise ConfigError(SECTION, str(e)) from None
