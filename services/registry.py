@@ -20,11 +20,12 @@ BUILDERS: dict[str, str] = {
     "gateway": "services.gateway.service:build",
     "ins": "services.ins.service:build",
     "lidar": "services.lidar.service:build",
+    "estimator": "services.estimator.service:build",
     "slam": "services.slam.service:build",
 }
 
 # Services `fsd up` starts when none are named, in start order.
-DEFAULT_UP: tuple[str, ...] = ("heartbeat",)
+DEFAULT_UP: tuple[str, ...] = ("gateway", "ins", "lidar", "estimator", "slam")
 
 
 def names() -> list[str]:

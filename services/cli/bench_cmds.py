@@ -11,6 +11,7 @@ BENCHES = {
     "ins": "services.bench.ins",
     "lidar": "services.bench.lidar",
     "slam": "services.bench.slam",
+    "estimator": "services.bench.estimator",
     "sim": "services.bench.sim",
     "lidar_sim": "services.bench.lidar_sim",
 }

@@ -96,16 +96,17 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _report(mcap_path: Path, run_dir: Path) -> str | None:
-    """The estimator's evaluation against the truth, once the estimator has landed."""
-    try:
-        from services.estimator.eval import evaluate, format_report
-    except ImportError:
-        return None
+    """The estimator's evaluation against the truth (and the baselines), as a table; JSON in report.json."""
+    from services.estimator.eval import EvalError, evaluate, format_table, public
+
     if not mcap_path.exists():
         return None
-    report = evaluate(list(mcap_io.read_records(mcap_path)))
-    (run_dir / "report.json").write_text(json.dumps(report, indent=2))
-    return format_report(report)
+    try:
+        report = evaluate(list(mcap_io.read_records(mcap_path)))
+    except EvalError as e:
+        return f"no evaluation: {e}"
+    (run_dir / "report.json").write_text(json.dumps(public(report), indent=2))
+    return format_table(report)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

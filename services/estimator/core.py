@@ -1,0 +1,478 @@
+"""The estimator service's pure core: schema messages in, FusionCore events in measurement-time order,
+VehicleState out at a fixed rate on the measurement-time line.
+
+Ordering: arriving messages wait in a small reorder buffer and are released, sorted by (stamp, kind, sensor),
+once the newest stamp seen is more than `output_delay_s` past them (strictly, so that every message sharing
+a stamp is released together, whatever order they came in). Output tick T (a multiple of the output period
+on the GPS time line) is published when the release horizon passes T, as state_at(T): it holds every
+released measurement with stamp <= T. With output_delay_s = 0 (live default) this costs no waiting beyond
+the next later message; offline (`harness.drive`, inputs sorted by stamp) the outputs do not depend on the
+file order. A message later than the horizon is still applied at its true time (FusionCore rewinds) and
+changes the states published after it.
+
+Wheel speeds are fused with the steering angle (front wheels) and only when they agree with the newest
+Correvit velocity (carried to the wheel with the gyro yaw rate) within the slip threshold.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from schemas import Message, keys
+from schemas.codec import Header
+from schemas.enums import GnssFixType, StateFlags
+from schemas.messages import (
+    EnuReference,
+    GnssFix,
+    Heading,
+    Imu,
+    OpticalVelocity,
+    SteeringAngle,
+    VehicleState,
+    WheelSpeeds,
+)
+from services.estimator.ekf import GatingConfig
+from services.estimator.ekf_model import InitialSigmas, ProcessNoise, SensorMount
+from services.estimator.fusion import FusionConfig, FusionCore
+from services.runtime.core import Output, ServiceCore
+
+NS = 1_000_000_000
+WHEEL_NAMES = ("wheel_fl", "wheel_fr", "wheel_rl", "wheel_rr")
+# release order of inputs sharing a stamp: the process input first, steering and Correvit before the wheels
+RANK = {"imu": 0, "enu_ref": 1, "heading": 2, "gnss1": 3, "gnss2": 4, "correvit": 5, "steering": 6, "wheels": 7}
+INPUTS = tuple(RANK)
+TIMEOUT_FLAGS = {
+    "imu": StateFlags.IMU_TIMEOUT,
+    "gnss1": StateFlags.GNSS1_TIMEOUT,
+    "gnss2": StateFlags.GNSS2_TIMEOUT,
+    "heading": StateFlags.HEADING_TIMEOUT,
+    "correvit": StateFlags.CORREVIT_TIMEOUT,
+    "wheels": StateFlags.WHEELS_TIMEOUT,
+}
+UNINIT_COV = 1e6  # variance published before initialisation
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """Sensor positions in body (m) and angles (rad), from the car config (see service.geometry_from_config)."""
+
+    gnss: tuple[tuple[float, float], tuple[float, float]] = ((-0.6, 0.0), (0.4, 0.0))
+    heading_angle: float = 0.0  # theta_s: direction of the antenna baseline gnss2 - gnss1 in body
+    correvit: tuple[float, float] = (0.8, 0.0)
+    correvit_angle: float = 0.0
+    wheels: tuple[tuple[float, float], ...] = ((1.0, 0.6), (1.0, -0.6), (-0.53, 0.59), (-0.53, -0.59))
+    wheel_radius: float = 0.2
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    """Everything tunable ([services.estimator] with defaults from [noise.*]); SI units, angles rad."""
+
+    output_rate_hz: float = 200.0
+    history_s: float = 0.5
+    output_delay_s: float = 0.0
+    max_future_s: float = 1.0
+    reset_after_rejections: int = 400  # consecutive late/future messages that mean the time line jumped
+    gyro_bias: bool = True
+    # process
+    accel_density: float = 0.14e-3 * 9.80665  # m/s^2/sqrt(Hz)
+    gyro_sigma: float = math.radians(0.0035) * math.sqrt(800.0)  # rad/s per sample
+    q_v: float = 1e-3
+    q_r: float = 0.5
+    q_bg: float = 1e-10
+    initial: InitialSigmas = field(default_factory=InitialSigmas)
+    gate_probability: float = 0.9999
+    readmit_after: int = 10
+    # measurements
+    gnss_std_floor_m: float = 0.01
+    gnss_std_inflation: float = 1.0
+    gnss_min_fix: int = int(GnssFixType.FIX_3D)
+    heading_std_floor_rad: float = math.radians(0.05)
+    correvit_speed_rel: float = 0.002
+    correvit_angle_std_rad: float = math.radians(0.2)
+    correvit_std_floor_mps: float = 0.01
+    wheel_std_radps: float = 0.05
+    wheel_model_std_mps: float = 0.3  # longitudinal tyre slip of driven / braked / free-rolling wheels
+    wheel_slip_abs_mps: float = 0.3  # a wheel off the Correvit by more than abs + rel * speed is slipping
+    wheel_slip_rel: float = 0.03
+    # health
+    timeouts_s: dict[str, float] = field(default_factory=lambda: {
+        "imu": 0.02, "gnss1": 0.5, "gnss2": 0.5, "heading": 0.5, "correvit": 0.05, "wheels": 0.05})
+    dead_reckoning_s: float = 0.5
+
+    def fusion_config(self) -> FusionConfig:
+        return FusionConfig(
+            noise=ProcessNoise(self.accel_density, self.q_v, self.q_r, self.q_bg),
+            gating=GatingConfig(probability=self.gate_probability, readmit_after=self.readmit_after),
+            initial=self.initial,
+            gyro_bias=self.gyro_bias,
+            gyro_sigma=self.gyro_sigma,
+            window_s=self.history_s,
+            max_future_s=self.max_future_s,
+        )
+
+
+class _RecentStamps:
+    """Stamps seen per input within the history window: duplicate detection in any arrival order."""
+
+    def __init__(self) -> None:
+        self._set: set[int] = set()
+        self._q: deque[int] = deque()
+
+    def add(self, stamp: int, oldest: int) -> bool:
+        """False when stamp was seen already."""
+        if stamp in self._set:
+            return False
+        q, s = self._q, self._set
+        while q and q[0] < oldest:
+            s.discard(q.popleft())
+        q.append(stamp)
+        s.add(stamp)
+        return True
+
+
+class EstimatorCore(ServiceCore):
+    """IMU, GNSS 1/2, heading, Correvit, wheels + steering -> fsd/state (VehicleState)."""
+
+    name = "estimator"
+
+    def __init__(self, settings: EstimatorSettings | None = None, geometry: Geometry | None = None,
+                 event_log: list | None = None) -> None:
+        super().__init__()
+        self.settings = st = settings or EstimatorSettings()
+        self.geometry = g = geometry or Geometry()
+        if st.output_rate_hz <= 0 or st.history_s <= 0 or st.output_delay_s < 0:
+            raise ValueError("estimator: output_rate_hz and history_s must be positive, output_delay_s >= 0")
+        self.event_log = event_log  # every event handed to the FusionCore, for the offline smoother
+        self._period = round(NS / st.output_rate_hz)
+        self._delay = round(st.output_delay_s * NS)
+        self._history = round(st.history_s * NS)
+        self._future = round(st.max_future_s * NS)
+        self._timeouts = {k: round(v * NS) for k, v in st.timeouts_s.items()}
+        self._dr_ns = round(st.dead_reckoning_s * NS)
+        self._gnss_mounts = tuple(SensorMount(f"gnss{i + 1}", p) for i, p in enumerate(g.gnss))
+        self._heading_mount = SensorMount("heading", angle=g.heading_angle)
+        self._correvit_mount = SensorMount("correvit", g.correvit, g.correvit_angle)
+        self._cv_c, self._cv_s = math.cos(g.correvit_angle), math.sin(g.correvit_angle)
+        wheel_sigma2 = st.wheel_std_radps**2 + (st.wheel_model_std_mps / g.wheel_radius) ** 2
+        self._wheel_r = np.array([[wheel_sigma2]])
+        self._rear_mounts = {i: SensorMount(WHEEL_NAMES[i], g.wheels[i], 0.0, g.wheel_radius) for i in (2, 3)}
+        self._front_mounts: dict[tuple[int, float], SensorMount] = {}
+        self._dispatch: dict[str, object] = {}
+        self._reset()
+        self.on(keys.IMU, self._on_imu)
+        self.on(keys.GNSS_FIX, self._on_gnss)
+        self.on(keys.HEADING, self._on_heading)
+        self.on(keys.CORREVIT, self._on_correvit)
+        self.on(keys.WHEELS, self._on_wheels)
+        self.on(keys.STEERING, self._on_steering)
+        self.on(keys.ENU_REF, self._on_enu_ref)
+
+    def _reset(self) -> None:
+        self.fusion = FusionCore(self.settings.fusion_config())
+        self._heap: list[tuple] = []
+        self._n_pushed = 0
+        self._newest: int | None = None
+        self._horizon: int | None = None  # every message with stamp < horizon is released
+        self._next_tick: int | None = None
+        self._seen = {k: _RecentStamps() for k in INPUTS}
+        self._last_in: dict[str, int] = {}
+        self._steer = 0.0
+        self._gyro_z = 0.0
+        self._correvit: tuple[int, float, float] | None = None  # stamp, body v at the IMU
+        self._wheel_slip = False
+        self._reject_run = 0
+        self.enu_ref: EnuReference | None = None
+
+    def handle(self, key: str, msg: Message) -> Sequence[Output]:
+        """As ServiceCore.handle, with the key -> handler match cached (a dict lookup per message)."""
+        h = self._dispatch.get(key)
+        if h is None:
+            h = self.handler_for(key)
+            if h is None:
+                self.counts["unhandled"] += 1
+                return ()
+            self._dispatch[key] = h
+        return h(key, msg)
+
+    # ------------------------------------------------------------ inputs
+
+    def _on_imu(self, key: str, m: Message) -> Sequence[Output]:
+        assert isinstance(m, Imu)
+        a, w = m.accel, m.gyro
+        v = (float(a[0]), float(a[1]), float(w[2]))
+        return self._arrive("imu", m.header.stamp, v, v)
+
+    def _on_gnss(self, key: str, m: Message) -> Sequence[Output]:
+        assert isinstance(m, GnssFix)
+        if m.antenna not in (1, 2):
+            self.reject("gnss_antenna", f"antenna {m.antenna} on {key}")
+            return ()
+        name = f"gnss{m.antenna}"
+        if int(m.fix) < self.settings.gnss_min_fix:
+            self.reject(f"{name}.no_fix", f"fix type {int(m.fix)}")
+            return ()
+        e, n = float(m.enu[0]), float(m.enu[1])
+        if not (math.isfinite(e) and math.isfinite(n)):
+            self.reject(f"{name}.no_enu", "enu is NaN (no p_ref yet)")
+            return ()
+        sd = m.pos_std
+        return self._arrive(name, m.header.stamp, (e, n, float(sd[0]), float(sd[1])), (e, n))
+
+    def _on_heading(self, key: str, m: Message) -> Sequence[Output]:
+        assert isinstance(m, Heading)
+        v = (m.heading, m.std)
+        return self._arrive("heading", m.header.stamp, v, v)
+
+    def _on_correvit(self, key: str, m: Message) -> Sequence[Output]:
+        assert isinstance(m, OpticalVelocity)
+        v = (m.vx, m.vy)
+        return self._arrive("correvit", m.header.stamp, v, v)
+
+    def _on_wheels(self, key: str, m: Message) -> Sequence[Output]:
+        assert isinstance(m, WheelSpeeds)
+        v = tuple(m.omega.tolist())
+        return self._arrive("wheels", m.header.stamp, v, v)
+
+    def _on_steering(self, key: str, m: Message) -> Sequence[Output]:
+        assert isinstance(m, SteeringAngle)
+        return self._arrive("steering", m.header.stamp, (m.angle,), (m.angle,))
+
+    def _on_enu_ref(self, key: str, m: Message) -> Sequence[Output]:
+        assert isinstance(m, EnuReference)
+        old = self.enu_ref
+        self.enu_ref = m
+        if old is not None and float(np.max(np.abs(old.ecef - m.ecef))) > 1e-3:
+            # a new origin: positions in the history are in the old frame; start again
+            self.counts["enu_ref_changed"] += 1
+            counts = self.counts
+            self._reset()
+            self.enu_ref, self.counts = m, counts
+        return ()
+
+    # ------------------------------------------------------------ ordering
+
+    def _arrive(self, name: str, stamp: int, values: tuple, check: tuple) -> Sequence[Output]:
+        self.counts[f"in.{name}"] += 1
+        if not all(map(math.isfinite, check)):
+            self.reject(f"{name}.nan", "non-finite value")
+            return ()
+        newest = self._newest
+        if newest is not None:
+            if stamp > newest + self._future:
+                return self._time_reject(name, "future", stamp)
+            if stamp < newest - self._history:
+                return self._time_reject(name, "late", stamp)
+        if not self._seen[name].add(stamp, (newest or stamp) - self._history):
+            self.reject(f"{name}.duplicate", f"stamp {stamp}")
+            return ()
+        self._reject_run = 0
+        heap = self._heap
+        self._n_pushed += 1
+        item = (stamp, RANK[name], self._n_pushed, name, values)
+        if newest is None or stamp > newest:
+            self._newest = newest = stamp
+        horizon = self._horizon
+        if horizon is not None and stamp < horizon:
+            self.counts["late_applied"] += 1
+            self._release(item)  # late: straight in, applied at its true time
+            return ()
+        heapq.heappush(heap, item)
+        limit = newest - self._delay  # release everything strictly older
+        if horizon is not None and limit <= horizon:
+            return ()
+        out: list[Output] = []
+        while heap and heap[0][0] < limit:
+            it = heapq.heappop(heap)
+            self._publish_until(it[0], out)
+            self._release(it)
+        self._horizon = limit
+        self._publish_until(limit, out)
+        return out
+
+    def _time_reject(self, name: str, reason: str, stamp: int) -> Sequence[Output]:
+        self.reject(f"{name}.{reason}", f"stamp {stamp} vs newest {self._newest}")
+        self._reject_run += 1
+        if self._reject_run >= self.settings.reset_after_rejections:
+            self.counts["time_jump_resets"] += 1
+            counts, ref = self.counts, self.enu_ref
+            self._reset()
+            self.counts, self.enu_ref = counts, ref
+        return ()
+
+    # ------------------------------------------------------------ release (measurement-time order)
+
+    def _release(self, item: tuple) -> None:
+        stamp, _, _, name, v = item
+        self._last_in[name] = max(stamp, self._last_in.get(name, stamp))
+        if self._next_tick is None:  # the first tick: the first multiple of the period at or after this
+            self._next_tick = -(-stamp // self._period) * self._period
+        st = self.settings
+        f = self.fusion
+        log = self.event_log
+        if name == "imu":
+            self._gyro_z = v[2]
+            ok = f.add_imu(stamp, v[:2], v[2])
+            if log is not None:
+                log.append(("imu", stamp, v[:2], v[2]))
+            self._count_fusion(name, ok)
+            return
+        if name == "gnss1" or name == "gnss2":
+            mount = self._gnss_mounts[0 if name == "gnss1" else 1]
+            floor, k = st.gnss_std_floor_m, st.gnss_std_inflation
+            sn, se = max(floor, k * v[2]), max(floor, k * v[3])
+            self._add(name, "gnss", stamp, v[:2], (se * se, sn * sn), mount)
+        elif name == "heading":
+            s = max(st.heading_std_floor_rad, v[1])
+            self._add(name, "heading", stamp, v[:1], s * s, self._heading_mount)
+        elif name == "correvit":
+            self._add(name, "correvit", stamp, v, self._correvit_r(v), self._correvit_mount)
+            self._remember_correvit(stamp, v)
+        elif name == "steering":
+            self._steer = v[0]
+        elif name == "wheels":
+            self._wheels(stamp, v)
+
+    def _add(self, name: str, kind: str, stamp: int, z: tuple, r: object, mount: SensorMount) -> None:
+        ok = self.fusion.add_measurement(kind, stamp, z, r, mount)
+        if ok and self.event_log is not None:
+            self.event_log.append((kind, stamp, z, r, mount))
+        self._count_fusion(name, ok)
+
+    def _count_fusion(self, name: str, ok: bool) -> None:
+        if not ok:
+            reason = self.fusion.last_rejection or "rejected"
+            self.reject(f"{name}.{reason}")
+
+    def _correvit_r(self, v: tuple) -> np.ndarray:
+        """Speed error along the velocity, angle error across it, plus an isotropic floor (sensor frame)."""
+        st = self.settings
+        speed = math.hypot(v[0], v[1])
+        s_along = st.correvit_speed_rel * speed
+        s_across = st.correvit_angle_std_rad * speed
+        floor2 = st.correvit_std_floor_mps**2
+        if speed < 1e-6:
+            return np.diag([floor2 + s_along**2, floor2 + s_across**2])
+        c, s = v[0] / speed, v[1] / speed
+        a2, b2 = s_along**2, s_across**2
+        return np.array([[c * c * a2 + s * s * b2 + floor2, c * s * (a2 - b2)],
+                         [c * s * (a2 - b2), s * s * a2 + c * c * b2 + floor2]])
+
+    def _remember_correvit(self, stamp: int, v: tuple) -> None:
+        """Body velocity at the IMU from the Correvit and the gyro: v = R(theta_s)^T z - r x p_s."""
+        c, s = self._cv_c, self._cv_s
+        ux, uy = c * v[0] - s * v[1], s * v[0] + c * v[1]
+        r = self._gyro_z
+        px, py = self.geometry.correvit
+        self._correvit = (stamp, ux + r * py, uy - r * px)
+
+    def _wheels(self, stamp: int, omega: tuple) -> None:
+        st, g = self.settings, self.geometry
+        ref = self._correvit
+        fresh = ref is not None and stamp - ref[0] <= self._timeouts.get("correvit", NS)
+        r = self._gyro_z
+        slip = False
+        steer = self._steer
+        for i, om in enumerate(omega):
+            wx, wy = g.wheels[i]
+            ang = steer if i < 2 else 0.0
+            if fresh:
+                assert ref is not None
+                c, s = math.cos(ang), math.sin(ang)
+                expected = c * (ref[1] - r * wy) + s * (ref[2] + r * wx)
+                if abs(om * g.wheel_radius - expected) > st.wheel_slip_abs_mps + st.wheel_slip_rel * abs(expected):
+                    slip = True
+                    self.counts[f"wheel_slip.{WHEEL_NAMES[i]}"] += 1
+                    continue
+            self._add("wheels", "wheel", stamp, (om,), self._wheel_r, self._wheel_mount(i, ang))
+        self._wheel_slip = slip
+
+    def _wheel_mount(self, i: int, angle: float) -> SensorMount:
+        if i >= 2:
+            return self._rear_mounts[i]
+        key = (i, angle)
+        m = self._front_mounts.get(key)
+        if m is None:
+            if len(self._front_mounts) > 4096:
+                self._front_mounts.clear()
+            m = self._front_mounts[key] = SensorMount(WHEEL_NAMES[i], self.geometry.wheels[i], angle,
+                                                      self.geometry.wheel_radius)
+        return m
+
+    # ------------------------------------------------------------ output
+
+    def _publish_until(self, limit: int, out: list[Output]) -> None:
+        """Publish every tick T < limit not yet published (at most one history window of them)."""
+        nt = self._next_tick
+        if nt is None or nt >= limit:
+            return
+        p = self._period
+        if limit - nt > self._history:
+            skip = (limit - nt - self._history) // p
+            nt += skip * p
+            self.counts["ticks_skipped"] += skip
+        while nt < limit:
+            out.append((keys.STATE.key(), self.state_message(nt)))
+            nt += p
+        self._next_tick = nt
+
+    def flags_at(self, tick: int) -> int:
+        f = self.fusion
+        flags = 0
+        if not f.initialised:
+            flags |= StateFlags.NOT_INITIALISED
+        last = self._last_in
+        for name, flag in TIMEOUT_FLAGS.items():
+            t = last.get(name)
+            if t is None or tick - t > self._timeouts.get(name, NS):
+                flags |= flag
+        fused = f.last_fused()
+        newest_fix = max((fused.get(n, -1) for n in ("gnss1", "gnss2")), default=-1)
+        if newest_fix < 0 or tick - newest_fix > self._dr_ns:
+            flags |= StateFlags.DEAD_RECKONING
+        outcomes = f.last_outcomes()
+        o = [outcomes[n] for n in ("gnss1", "gnss2") if n in outcomes]
+        if o:
+            newest = max(s for s, _ in o)
+            if any(s == newest and res == "gated" for s, res in o):
+                flags |= StateFlags.GNSS_OUTLIER
+        if self._wheel_slip:
+            flags |= StateFlags.WHEEL_SLIP
+        return int(flags)
+
+    def state_message(self, tick: int) -> VehicleState:
+        flags = self.flags_at(tick)
+        if flags & StateFlags.NOT_INITIALISED:
+            newest = self._last_in.get("imu", tick)
+            return VehicleState(header=Header(stamp=tick), x=np.zeros(6), cov=np.eye(6) * UNINIT_COV,
+                                flags=flags, newest_age_ns=tick - newest, accel=np.zeros(2))
+        est = self.fusion.state_at(tick)
+        return VehicleState(header=Header(stamp=tick), x=est.x[:6].copy(), cov=est.P[:6, :6].copy(),
+                            flags=flags, newest_age_ns=tick - est.newest_ns, accel=np.array(est.accel))
+
+    def close(self) -> Sequence[Output]:
+        """End of input: release what waits in the reorder buffer and publish the ticks it covers."""
+        out: list[Output] = []
+        heap = self._heap
+        while heap:
+            it = heapq.heappop(heap)
+            self._publish_until(it[0], out)
+            self._release(it)
+        if self._newest is not None:
+            self._horizon = self._newest + 1
+            self._publish_until(self._newest + 1, out)
+        return out
+
+    def details(self) -> dict[str, float]:
+        d: dict[str, float] = {}
+        for kind, c in self.fusion.counters().items():
+            for what, n in c.items():
+                if n:
+                    d[f"fusion.{kind}.{what}"] = float(n)
+        return d

@@ -1,0 +1,279 @@
+"""The EKF of thesis 4.2/4.3: predict with the IMU as input, Joseph-form updates, chi-square gating and a
+robust re-admission rule for heavy-tailed outliers.
+
+Robustness: a measurement whose NIS exceeds the chi-square gate of its kind is rejected (a GNSS multipath
+jump leaves the state untouched). A sensor whose measurements are rejected `readmit_after` times in a row is
+more likely right than the filter (a real step after an outage, a filter that drifted): the next rejected one
+is then applied after inflating the covariance of the states it observes by NIS/gate, which brings the NIS
+back to the gate and lets the filter jump to the measurement; any accept resets the count, so one sensor can
+inflate P at most once per readmit_after + 1 measurements.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.stats import chi2
+
+from services.estimator.ekf_model import (
+    ANGULAR,
+    BASE_DIM,
+    BG,
+    MEAS_DIM,
+    TH,
+    YR,
+    ProcessNoise,
+    SensorMount,
+    discrete_step,
+    measure,
+    wrap_angle,
+)
+
+
+class EkfError(ValueError):
+    """Bad input to the filter (shapes, non-finite values, unknown kind)."""
+
+
+@dataclass(frozen=True)
+class GatingConfig:
+    """Chi-square gate probability and re-admission count, per measurement kind (with defaults)."""
+
+    probability: float = 0.9999
+    per_kind_probability: Mapping[str, float] = field(default_factory=dict)
+    readmit_after: int = 10
+    per_kind_readmit: Mapping[str, int] = field(default_factory=dict)
+
+    def gate(self, kind: str, dim: int) -> float:
+        p = self.per_kind_probability.get(kind, self.probability)
+        if not 0.0 < p < 1.0:
+            return math.inf
+        return float(chi2.ppf(p, dim))
+
+    def readmit(self, kind: str) -> int:
+        return self.per_kind_readmit.get(kind, self.readmit_after)
+
+
+@dataclass(frozen=True)
+class UpdateResult:
+    accepted: bool
+    nis: float
+    readmitted: bool = False
+
+
+class Ekf:
+    """State x (6 or 7 with `gyro_bias`), covariance P; predict(dt, accel) and update(kind, z, R, mount)."""
+
+    # rejections: consecutive gated measurements per sensor name; replaced on change, never mutated
+
+    def __init__(
+        self,
+        noise: ProcessNoise | None = None,
+        gating: GatingConfig | None = None,
+        gyro_bias: bool = False,
+        max_dt_s: float = 0.01,
+    ) -> None:
+        self.noise = noise or ProcessNoise()
+        self.gating = gating or GatingConfig()
+        self.dim = BASE_DIM + (1 if gyro_bias else 0)
+        self.max_dt_s = max_dt_s
+        self.x = np.zeros(self.dim)
+        self.P = np.eye(self.dim)
+        self.rejections: dict[str, int] = {}
+        self._q = self.noise.diagonal(self.dim)
+        self._eye = np.eye(self.dim)
+        self._f = np.eye(self.dim)
+        self._half_q: dict[float, np.ndarray] = {}
+        self._gates = {k: self.gating.gate(k, m) for k, m in MEAS_DIM.items()}
+        self._readmit = {k: self.gating.readmit(k) for k in MEAS_DIM}
+        self.last_f: np.ndarray = self._eye.copy()
+
+    def reset(self, x: np.ndarray, p: np.ndarray) -> None:
+        x = np.asarray(x, dtype=float).copy()
+        p = np.asarray(p, dtype=float).copy()
+        if x.shape != (self.dim,) or p.shape != (self.dim, self.dim):
+            raise EkfError(f"reset needs x ({self.dim},) and P ({self.dim},{self.dim})")
+        x[TH] = wrap_angle(x[TH])
+        self.x, self.P = x, 0.5 * (p + p.T)
+        self.rejections = {}
+
+    # ------------------------------------------------------------ predict
+
+    def predict(self, dt_s: float, accel_xy: tuple[float, float], record_f: bool = False) -> None:
+        """Propagate over dt_s (split into steps of at most max_dt_s) with accel held constant.
+
+        With record_f the transition of the whole interval is kept in `last_f` (for the RTS smoother).
+        """
+        if dt_s < 0.0 or not math.isfinite(dt_s):
+            raise EkfError(f"predict needs dt >= 0, got {dt_s}")
+        if dt_s == 0.0:
+            if record_f:
+                self.last_f = self._eye.copy()
+            return
+        steps = 1 if dt_s <= self.max_dt_s else math.ceil(dt_s / self.max_dt_s - 1e-9)
+        h = dt_s / steps
+        half = self._half_q.get(h)
+        if half is None:  # Qc dt/2 as a matrix, cached per step length (sensor periods repeat)
+            if len(self._half_q) >= 512:
+                self._half_q.clear()
+            half = self._half_q[h] = np.diag(self._q * (0.5 * h))
+        # never mutate self.x / self.P in place: callers may hold them (snapshots)
+        x, p, f = self.x, self.P, self._f
+        if steps == 1 and not record_f:
+            x, f = discrete_step(x, accel_xy, h, f)
+            p = f @ (p + half) @ f.T
+            p += half
+            self.x, self.P = x, p
+            return
+        f_total = self._eye.copy() if record_f else None
+        for _ in range(steps):
+            x, f = discrete_step(x, accel_xy, h, f)
+            p = f @ (p + half) @ f.T
+            p += half
+            if f_total is not None:
+                f_total = f @ f_total
+        self.x, self.P = x, p
+        if f_total is not None:
+            self.last_f = f_total
+
+    # ------------------------------------------------------------ update
+
+    def innovation(
+        self, kind: str, z: np.ndarray, mount: SensorMount
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(residual y = z - h(x), H), y wrapped for angular kinds."""
+        z_hat, h = measure(kind, self.x, mount)
+        y = z - z_hat
+        if kind in ANGULAR:
+            y[0] = wrap_angle(y[0])
+        return y, h
+
+    def update(
+        self, kind: str, z: np.ndarray, r: np.ndarray, mount: SensorMount
+    ) -> UpdateResult:
+        """Gated Joseph-form update; R is the m x m measurement covariance."""
+        y, h = self.innovation(kind, z, mount)
+        if h.shape[0] == 1:
+            return self._update_scalar(kind, float(y[0]), h[0], float(r[0, 0]), mount)
+        p = self.P
+        pht = p @ h.T
+        s_inv = _inv_small(h @ pht + r)
+        nis = float(y @ s_inv @ y)
+        readmitted = self._gate(kind, mount, nis)
+        if readmitted is None:
+            return UpdateResult(False, nis)
+        if readmitted:
+            p = self._inflate(p, h, nis, kind)
+            pht = p @ h.T
+            s_inv = _inv_small(h @ pht + r)
+        k = pht @ s_inv
+        x = self.x + k @ y
+        a = self._eye - k @ h
+        p = a @ p @ a.T + k @ r @ k.T
+        self._commit(x, p)
+        return UpdateResult(True, nis, readmitted)
+
+    def update_yaw_rate(self, z: float, r: float, mount: SensorMount) -> UpdateResult:
+        """The gyro's z = r (+ b_g) update (the most frequent one) without building H: P h is a column."""
+        p = self.P
+        x = self.x
+        if self.dim > BASE_DIM:
+            y = z - x[YR] - x[BG]
+            u = p[:, YR] + p[:, BG]
+            s = float(u[YR] + u[BG]) + r
+        else:
+            y = z - x[YR]
+            u = p[:, YR]
+            s = float(u[YR]) + r
+        nis = y * y / s
+        readmitted = self._gate("yaw_rate", mount, nis)
+        if readmitted is None:
+            return UpdateResult(False, nis)
+        if readmitted:
+            h = np.zeros(self.dim)
+            h[YR] = 1.0
+            if self.dim > BASE_DIM:
+                h[BG] = 1.0
+            return self._update_scalar("yaw_rate", y, h, r, mount, nis)
+        k = u * (1.0 / s)
+        w = u * (1.0 / math.sqrt(s))
+        self.P = p - np.multiply.outer(w, w)
+        x = x + k * y
+        x[TH] = wrap_angle(x[TH])
+        self.x = x
+        return UpdateResult(True, nis)
+
+    def _update_scalar(
+        self, kind: str, y: float, h: np.ndarray, r: float, mount: SensorMount, readmit_nis: float | None = None
+    ) -> UpdateResult:
+        """m = 1 with vectors only: u = P h, s = h u + r, k = u / s. For this (optimal) gain the Joseph form
+        (I - k h)P(I - k h)^T + r k k^T equals P - u u^T / s, computed as P - w w^T with w = u / sqrt(s), which
+        keeps P exactly symmetric (and PSD up to rounding) with one outer product."""
+        p = self.P
+        u = p @ h
+        s = float(u @ h) + r
+        nis = y * y / s
+        if readmit_nis is None:
+            readmitted = self._gate(kind, mount, nis)
+            if readmitted is None:
+                return UpdateResult(False, nis)
+        else:  # already gated by the caller: a re-admission
+            nis, readmitted = readmit_nis, True
+        if readmitted:
+            p = self._inflate(p, h[None, :], nis, kind)
+            u = p @ h
+            s = float(u @ h) + r
+        k = u * (1.0 / s)
+        w = u * (1.0 / math.sqrt(s))
+        p = p - np.multiply.outer(w, w)  # exactly symmetric when P is
+        x = self.x + k * y
+        if k[TH] != 0.0:
+            x[TH] = wrap_angle(x[TH])
+        self.x, self.P = x, p
+        return UpdateResult(True, nis, readmitted)
+
+    def _gate(self, kind: str, mount: SensorMount, nis: float) -> bool | None:
+        """None: rejected; False: accepted; True: accepted as a re-admission (inflate first)."""
+        name = mount.name
+        rej = self.rejections
+        if nis <= self._gates[kind]:
+            if rej.get(name):
+                self._set_rejections(name, 0)
+            return False
+        count = rej.get(name, 0) + 1
+        limit = self._readmit[kind]
+        if limit <= 0 or count <= limit or not math.isfinite(nis):
+            self._set_rejections(name, count)
+            return None
+        self._set_rejections(name, 0)
+        return True
+
+    def _set_rejections(self, name: str, count: int) -> None:
+        """Copy on write: snapshots share the dict, so it is replaced, never changed in place."""
+        rej = dict(self.rejections)
+        rej[name] = count
+        self.rejections = rej
+
+    def _inflate(self, p: np.ndarray, h: np.ndarray, nis: float, kind: str) -> np.ndarray:
+        """The sensor disagrees persistently: trust it once, inflating the variance of the states it observes
+        (D P D, D = sqrt(NIS/gate) there, PSD kept) so that its NIS comes down to about the gate."""
+        d = np.where(np.any(h != 0.0, axis=0), math.sqrt(nis / self._gates[kind]), 1.0)
+        return p * np.multiply.outer(d, d)
+
+    def _commit(self, x: np.ndarray, p: np.ndarray) -> None:
+        x[TH] = wrap_angle(x[TH])
+        self.x = x
+        p += p.T
+        p *= 0.5
+        self.P = p
+
+
+def _inv_small(s: np.ndarray) -> np.ndarray:
+    """Inverse of a 1x1 / 2x2 innovation covariance without LAPACK overhead."""
+    if s.shape[0] == 2:
+        a, b, c, d = s[0, 0], s[0, 1], s[1, 0], s[1, 1]
+        det = a * d - b * c
+        return np.array([[d / det, -b / det], [-c / det, a / det]])
+    return np.linalg.inv(s)

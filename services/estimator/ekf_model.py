@@ -1,0 +1,266 @@
+"""Process and measurement models of the vehicle EKF (thesis section 4.3, eq. 4.13-4.24).
+
+State x = [p_x, p_y, theta, v_x, v_y, r] (+ optional gyro z-bias b_g): p, theta in `enu` (theta from east,
+CCW), v, r in `body` (x forward, y left, origin at the IMU). R(theta) = [[c, s], [-s, c]] maps enu -> body.
+
+Process (continuous): p' = R^T v, theta' = r, v' = a + [v_y r, -v_x r] + n_v, r' = n_r, b_g' = n_b, with the
+IMU specific force a (body x/y) as input.
+
+Measurement functions return (z_hat, H) with H the analytic Jacobian (m x n); `n` is 6 or 7 (bias state).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+PX, PY, TH, VX, VY, YR, BG = range(7)
+BASE_DIM = 6
+TWO_PI = 2.0 * math.pi
+
+
+class ModelError(ValueError):
+    """Bad model input: unknown measurement kind, missing mounting parameter."""
+
+
+def wrap_angle(a: float) -> float:
+    """Angle wrapped to (-pi, pi]."""
+    return math.pi - (math.pi - a) % TWO_PI
+
+
+@dataclass(frozen=True)
+class SensorMount:
+    """Where a sensor sits on the car and how it is turned.
+
+    p: position in `body` (m); angle: mounting angle theta_s (rad) — for a wheel the steering angle of that
+    wheel at the measurement time (0 for rear wheels); radius: wheel radius (m), wheel speed only.
+    """
+
+    name: str
+    p: tuple[float, float] = (0.0, 0.0)
+    angle: float = 0.0
+    radius: float = 0.0
+
+    @classmethod
+    def coerce(cls, params: SensorMount | Mapping[str, Any] | None, default_name: str) -> SensorMount:
+        if params is None:
+            return cls(default_name)
+        if isinstance(params, SensorMount):
+            return params
+        if isinstance(params, Mapping):
+            p = params.get("p", (0.0, 0.0))
+            if len(p) != 2:
+                raise ModelError(f"mount position needs 2 components, got {p!r}")
+            return cls(
+                name=str(params.get("name", default_name)),
+                p=(float(p[0]), float(p[1])),
+                angle=float(params.get("angle", 0.0)),
+                radius=float(params.get("radius", 0.0)),
+            )
+        raise ModelError(f"sensor params must be a SensorMount or a mapping, got {type(params).__name__}")
+
+
+@dataclass(frozen=True)
+class ProcessNoise:
+    """Continuous-time noise spectral densities.
+
+    accel_density: IMU accelerometer white noise (m/s^2/sqrt(Hz)); per-sample sigma = density * sqrt(rate).
+    q_v: extra velocity random walk for model error, n_v (m^2/s^3). q_r: yaw-rate random walk, n_r (rad^2/s^3).
+    q_bg: gyro bias random walk (rad^2/s^3), used with the bias state only.
+    """
+
+    accel_density: float = 0.002
+    q_v: float = 1e-3
+    q_r: float = 0.5
+    q_bg: float = 1e-8
+
+    def diagonal(self, dim: int) -> np.ndarray:
+        """Continuous noise PSD per state (zero on p and theta)."""
+        q = [0.0, 0.0, 0.0, self.q_v + self.accel_density**2, self.q_v + self.accel_density**2, self.q_r]
+        if dim > BASE_DIM:
+            q.append(self.q_bg)
+        return np.array(q)
+
+
+@dataclass(frozen=True)
+class InitialSigmas:
+    """Standard deviations of P_initial (eq. 4.19); `theta_unknown` when no heading is available at start."""
+
+    p: float = 1.0
+    theta: float = 0.05
+    theta_unknown: float = math.pi
+    v: float = 5.0
+    r: float = 0.2
+    bg: float = 0.02
+
+    def covariance(self, dim: int, heading_known: bool = True) -> np.ndarray:
+        th = self.theta if heading_known else self.theta_unknown
+        d = [self.p, self.p, th, self.v, self.v, self.r]
+        if dim > BASE_DIM:
+            d.append(self.bg)
+        return np.diag(np.square(d))
+
+
+# ---------------------------------------------------------------- process
+
+
+def f_continuous(x: np.ndarray, accel: tuple[float, float]) -> np.ndarray:
+    """Noise-free state derivative (eq. 4.18)."""
+    th, vx, vy, r = x[TH], x[VX], x[VY], x[YR]
+    c, s = math.cos(th), math.sin(th)
+    dx = np.zeros(len(x))
+    dx[PX] = c * vx - s * vy
+    dx[PY] = s * vx + c * vy
+    dx[TH] = r
+    dx[VX] = accel[0] + vy * r
+    dx[VY] = accel[1] - vx * r
+    return dx
+
+
+def jacobian_continuous(x: np.ndarray) -> np.ndarray:
+    """A = df/dx of eq. 4.18 (eq. 4.8 before discretisation)."""
+    th, vx, vy, r = x[TH], x[VX], x[VY], x[YR]
+    c, s = math.cos(th), math.sin(th)
+    a = np.zeros((len(x), len(x)))
+    a[PX, TH], a[PX, VX], a[PX, VY] = -s * vx - c * vy, c, -s
+    a[PY, TH], a[PY, VX], a[PY, VY] = c * vx - s * vy, s, c
+    a[TH, YR] = 1.0
+    a[VX, VY], a[VX, YR] = r, vy
+    a[VY, VX], a[VY, YR] = -r, -vx
+    return a
+
+
+def discrete_step(
+    x: np.ndarray, accel: tuple[float, float], dt: float, f_out: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """One second-order step of the process over dt; returns (x_next, F) with F its exact Jacobian.
+
+    v is advanced by Euler, p by the midpoint rule with heading and velocity at dt/2. F is written into
+    f_out when given (it must be the identity outside the entries set here, as a fresh F from this function is).
+    """
+    xl = x.tolist()  # plain floats: numpy scalar arithmetic is several times slower
+    px, py, th, vx, vy, r = xl[:6]
+    h = 0.5 * dt
+    ax = accel[0] + vy * r
+    ay = accel[1] - vx * r
+    c, s = math.cos(th + r * h), math.sin(th + r * h)
+    mx, my = vx + h * ax, vy + h * ay
+    gx, gy = c * mx - s * my, s * mx + c * my  # midpoint velocity in enu
+    xl[:5] = (px + gx * dt, py + gy * dt, wrap_angle(th + r * dt), vx + ax * dt, vy + ay * dt)
+    xn = np.array(xl)
+    f = np.eye(len(x)) if f_out is None else f_out
+    hr = h * r
+    f[0, 2] = -gy * dt
+    f[0, 3] = (c + s * hr) * dt
+    f[0, 4] = (c * hr - s) * dt
+    f[0, 5] = (-gy * h + (c * vy + s * vx) * h) * dt
+    f[1, 2] = gx * dt
+    f[1, 3] = (s - c * hr) * dt
+    f[1, 4] = (s * hr + c) * dt
+    f[1, 5] = (gx * h + (s * vy - c * vx) * h) * dt
+    f[2, 5] = dt
+    f[3, 4] = r * dt
+    f[3, 5] = vy * dt
+    f[4, 3] = -r * dt
+    f[4, 5] = -vx * dt
+    return xn, f
+
+
+def predict_covariance(p: np.ndarray, f: np.ndarray, q_diag: np.ndarray, dt: float) -> np.ndarray:
+    """P <- F P F^T + Q with the trapezoidal Q = (Qc + F Qc F^T) dt / 2, i.e. F (P + Qc dt/2) F^T + Qc dt/2."""
+    half = q_diag * (0.5 * dt)
+    p = p + np.diag(half)
+    p = f @ p @ f.T
+    p[np.diag_indices_from(p)] += half
+    return p
+
+
+# ---------------------------------------------------------------- measurements
+
+MeasFn = Callable[[np.ndarray, SensorMount], tuple[np.ndarray, np.ndarray]]
+
+
+def h_gnss(x: np.ndarray, m: SensorMount) -> tuple[np.ndarray, np.ndarray]:
+    """Antenna position in enu: p + R(theta)^T p_s (eq. 4.20)."""
+    c, s = math.cos(x[TH]), math.sin(x[TH])
+    sx, sy = m.p
+    z = np.array([x[PX] + c * sx - s * sy, x[PY] + s * sx + c * sy])
+    jac = np.zeros((2, len(x)))
+    jac[0, PX] = 1.0
+    jac[1, PY] = 1.0
+    jac[0, TH] = -s * sx - c * sy
+    jac[1, TH] = c * sx - s * sy
+    return z, jac
+
+
+def h_heading(x: np.ndarray, m: SensorMount) -> tuple[np.ndarray, np.ndarray]:
+    """Dual-antenna heading theta + theta_s (eq. 4.21), wrapped; the residual must be wrapped too."""
+    jac = np.zeros((1, len(x)))
+    jac[0, TH] = 1.0
+    return np.array([wrap_angle(x[TH] + m.angle)]), jac
+
+
+def _point_velocity(x: np.ndarray, m: SensorMount) -> tuple[float, float, float, float, float, float]:
+    """Velocity of the mount point (v + r x p_s) turned into the sensor frame by R(angle).
+
+    Returns (z_x, z_y, dz_x/dr, dz_y/dr, c, s); dz/dv is R(angle) = [[c, s], [-s, c]].
+    """
+    c, s = math.cos(m.angle), math.sin(m.angle)
+    sx, sy = m.p
+    r = x[YR]
+    ux, uy = x[VX] - r * sy, x[VY] + r * sx
+    return c * ux + s * uy, -s * ux + c * uy, -c * sy + s * sx, s * sy + c * sx, c, s
+
+
+def h_correvit(x: np.ndarray, m: SensorMount) -> tuple[np.ndarray, np.ndarray]:
+    """Optical ground speed R(theta_s)(v + r [-p_s,y, p_s,x]) (eq. 4.22)."""
+    zx, zy, dxr, dyr, c, s = _point_velocity(x, m)
+    jac = np.zeros((2, len(x)))
+    jac[0, VX], jac[0, VY], jac[0, YR] = c, s, dxr
+    jac[1, VX], jac[1, VY], jac[1, YR] = -s, c, dyr
+    return np.array([zx, zy]), jac
+
+
+def h_wheel(x: np.ndarray, m: SensorMount) -> tuple[np.ndarray, np.ndarray]:
+    """Wheel angular speed: longitudinal wheel-centre velocity (steered by `angle`) / radius (rad/s)."""
+    if m.radius <= 0.0:
+        raise ModelError(f"wheel {m.name!r} needs a positive radius, got {m.radius}")
+    zx, _, dxr, _, c, s = _point_velocity(x, m)
+    k = 1.0 / m.radius
+    jac = np.zeros((1, len(x)))
+    jac[0, VX], jac[0, VY], jac[0, YR] = c * k, s * k, dxr * k
+    return np.array([zx * k]), jac
+
+
+def h_yaw_rate(x: np.ndarray, m: SensorMount) -> tuple[np.ndarray, np.ndarray]:
+    """Gyro z: r (eq. 4.23), plus b_g when the bias state is present."""
+    jac = np.zeros((1, len(x)))
+    jac[0, YR] = 1.0
+    z = x[YR]
+    if len(x) > BASE_DIM:
+        jac[0, BG] = 1.0
+        z += x[BG]
+    return np.array([z]), jac
+
+
+MEASUREMENTS: dict[str, MeasFn] = {
+    "gnss": h_gnss,
+    "heading": h_heading,
+    "correvit": h_correvit,
+    "wheel": h_wheel,
+    "yaw_rate": h_yaw_rate,
+}
+MEAS_DIM: dict[str, int] = {"gnss": 2, "heading": 1, "correvit": 2, "wheel": 1, "yaw_rate": 1}
+ANGULAR: frozenset[str] = frozenset({"heading"})
+
+
+def measure(kind: str, x: np.ndarray, mount: SensorMount) -> tuple[np.ndarray, np.ndarray]:
+    """(z_hat, H) of measurement `kind` at state x."""
+    fn = MEASUREMENTS.get(kind)
+    if fn is None:
+        raise ModelError(f"unknown measurement kind {kind!r}; known: {sorted(MEASUREMENTS)}")
+    return fn(x, mount)

@@ -1,0 +1,436 @@
+"""Asynchronous, time-ordered sensor fusion around the EKF, with rewind for late measurements.
+
+Events arrive in any order and are applied in measurement-time order, each at its own stamp (nothing is
+resampled). The IMU is the process input (its acceleration is held from one sample to the next) and its
+gyro z is the yaw-rate measurement (eq. 4.23). A snapshot after every event over a history window lets a
+late event be applied at its true time: rewind to the snapshot before it and re-apply everything after.
+
+Processing is lazy: admitted events are queued in order and run when a result is asked for (estimate,
+state_at, counters) or when the history needs pruning, so a burst of late events costs one replay. The
+order is a total order on event content (stamp, kind, sensor, values), so any arrival order within the
+window gives bit-identical results.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_left, bisect_right
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from services.estimator.ekf import Ekf, GatingConfig, UpdateResult
+from services.estimator.ekf_model import (
+    MEAS_DIM,
+    PX,
+    PY,
+    TH,
+    YR,
+    InitialSigmas,
+    ProcessNoise,
+    SensorMount,
+    wrap_angle,
+)
+
+NS = 1_000_000_000
+IMU = "imu"
+# processing order of events that share a stamp: the input first, heading before GNSS (initialisation)
+KIND_RANK = {IMU: 0, "heading": 1, "gnss": 2, "correvit": 3, "wheel": 4, "yaw_rate": 5}
+OUTCOMES = ("accepted", "readmitted", "gated", "pre_init")
+REJECTIONS = ("late_rejected", "duplicates", "invalid", "future_rejected")
+
+
+class FusionError(ValueError):
+    """Malformed input (unknown kind, wrong shape, non-integer stamp) or a query the core cannot answer."""
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    noise: ProcessNoise = field(default_factory=ProcessNoise)
+    gating: GatingConfig = field(default_factory=GatingConfig)
+    initial: InitialSigmas = field(default_factory=InitialSigmas)
+    gyro_bias: bool = False
+    gyro_sigma: float = 0.005  # rad/s, per IMU sample: R of the yaw-rate measurement
+    imu_name: str = IMU
+    window_s: float = 0.5
+    max_future_s: float = 1.0
+    init_heading_max_age_s: float = 0.2
+    max_predict_dt_s: float = 0.01
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """x, P at stamp_ns; newest_ns: stamp of the newest event it includes; accel: the held IMU input."""
+
+    stamp_ns: int
+    x: np.ndarray
+    P: np.ndarray
+    newest_ns: int = -1
+    accel: tuple[float, float] = (0.0, 0.0)
+
+
+# recorder(order_key, stamp_ns, kind, x_pred, P_pred, F, x_filt, P_filt), per processed event after
+# initialisation; a replay after a late event calls it again for the same keys (the last call counts)
+Recorder = Callable[[tuple, int, str, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray], None]
+# on_final(stamp_ns, kind, x, P): an event left the history window, its posterior is final
+FinalHook = Callable[[int, str, np.ndarray, np.ndarray], None]
+
+
+class _Event:
+    __slots__ = ("key", "kind", "mount", "outcome", "r", "stamp", "z")
+
+    def __init__(self, key: tuple, kind: str, stamp: int, z: np.ndarray, r: Any, mount: SensorMount) -> None:
+        self.key, self.kind, self.stamp, self.z, self.r, self.mount = key, kind, stamp, z, r, mount
+        self.outcome: str | None = None
+
+
+class FusionCore:
+    """Time-ordered EKF fusion of IMU, GNSS antennas, dual-antenna heading, Correvit, yaw rate, wheels."""
+
+    def __init__(
+        self,
+        config: FusionConfig | None = None,
+        on_final: FinalHook | None = None,
+        recorder: Recorder | None = None,
+    ) -> None:
+        self.config = cfg = config or FusionConfig()
+        if cfg.window_s <= 0 or cfg.max_future_s <= 0:
+            raise FusionError("window_s and max_future_s must be positive")
+        self._ekf = Ekf(cfg.noise, cfg.gating, cfg.gyro_bias, cfg.max_predict_dt_s)
+        self._window_ns = int(cfg.window_s * NS)
+        self._future_ns = int(cfg.max_future_s * NS)
+        self._init_age_ns = int(cfg.init_heading_max_age_s * NS)
+        self._gyro_var = cfg.gyro_sigma**2
+        self._imu_mount = SensorMount(cfg.imu_name)
+        self._on_final = on_final
+        self._recorder = recorder
+        # filter state that snapshots capture
+        self._t: int | None = None
+        self._accel: tuple[float, float] = (0.0, 0.0)
+        self._init = False
+        self._pre_heading: tuple[int, float] | None = None
+        self._last_gyro = 0.0
+        # history
+        self._keys: list[tuple] = []
+        self._events: list[_Event] = []
+        self._snaps: list[tuple] = []
+        self._keyset: set[tuple] = set()
+        self._base = self._snapshot()
+        self._newest: int | None = None
+        self._counts: dict[str, dict[str, int]] = {}
+        self._last_stamp: dict[str, int] = {}
+        self._last_outcome: dict[str, tuple[int, str]] = {}
+        self._last_fused: dict[str, int] = {}
+        self.last_rejection: str | None = None  # why the last add_* returned False
+
+    # ------------------------------------------------------------ input
+
+    def add_imu(self, stamp_ns: int, accel_xy: Sequence[float], gyro_z: float) -> bool:
+        """IMU sample (specific force body x/y in m/s^2, gyro z in rad/s). True when admitted."""
+        try:
+            ax, ay = accel_xy
+            z = np.array([float(ax), float(ay), float(gyro_z)])
+        except (TypeError, ValueError) as e:
+            raise FusionError(f"IMU sample needs 2 accel values and a gyro value: {accel_xy!r}, {gyro_z!r}") from e
+        return self._admit(IMU, _stamp(stamp_ns), z, None, self._imu_mount)
+
+    def add_measurement(
+        self,
+        kind: str,
+        stamp_ns: int,
+        z: Sequence[float] | float,
+        R: Any,
+        sensor_params: SensorMount | Mapping[str, Any] | None = None,
+    ) -> bool:
+        """Measurement of `kind` (gnss, heading, correvit, wheel, yaw_rate); R: m x m covariance, or a
+        vector of variances, or one variance. True when admitted to the history (gating happens later)."""
+        dim = MEAS_DIM.get(kind)
+        if dim is None:
+            raise FusionError(f"unknown measurement kind {kind!r}; known: {sorted(MEAS_DIM)}")
+        zv = _vector(z, dim, "z")
+        r = _covariance(R, dim)
+        mount = SensorMount.coerce(sensor_params, kind)
+        if kind == "wheel" and mount.radius <= 0.0:
+            raise FusionError(f"wheel {mount.name!r} needs a positive radius")
+        stamp = _stamp(stamp_ns)
+        rl = r.ravel().tolist()
+        if not (all(map(math.isfinite, rl)) and all(v > 0.0 for v in rl[:: dim + 1])):
+            self._reject(kind, "invalid")
+            return False
+        return self._admit(kind, stamp, zv, r, mount)
+
+    def _admit(self, kind: str, stamp: int, z: np.ndarray, r: Any, mount: SensorMount) -> bool:
+        zl = z.tolist()
+        if not all(map(math.isfinite, zl)):
+            self._reject(kind, "invalid")
+            return False
+        key = (stamp, KIND_RANK[kind], mount.name, *zl, mount.angle)
+        if key in self._keyset:
+            self._reject(kind, "duplicates")
+            return False
+        newest = self._newest
+        if newest is not None:
+            if stamp < newest - self._window_ns:
+                self._reject(kind, "late_rejected")
+                return False
+            if stamp > newest + self._future_ns:
+                self._reject(kind, "future_rejected")
+                return False
+        self.last_rejection = None
+        ev = _Event(key, kind, stamp, z, r, mount)
+        self._keyset.add(key)
+        if not self._keys or key > self._keys[-1]:
+            self._keys.append(key)
+            self._events.append(ev)
+        else:
+            i = bisect_right(self._keys, key)
+            self._keys.insert(i, key)
+            self._events.insert(i, ev)
+            del self._snaps[i:]  # everything from i on is replayed
+        if newest is None or stamp > newest:
+            self._newest = newest = stamp
+        if mount.name not in self._last_stamp or stamp > self._last_stamp[mount.name]:
+            self._last_stamp[mount.name] = stamp
+        if self._keys[0][0] < newest - 2 * self._window_ns:
+            self._prune()
+        return True
+
+    # ------------------------------------------------------------ processing
+
+    def process_pending(self) -> None:
+        """Run every queued event (in order, from the snapshot before the first one)."""
+        events, snaps = self._events, self._snaps
+        i = len(snaps)  # snapshots exist for the processed prefix only
+        n = len(events)
+        if i >= n:
+            return
+        self._restore(snaps[i - 1] if i > 0 else self._base)
+        last_outcome, last_fused = self._last_outcome, self._last_fused
+        for ev in events[i:]:
+            outcome = self._process(ev)
+            if outcome != ev.outcome:
+                if ev.outcome is not None:
+                    self._count(ev.kind, ev.outcome, -1)
+                self._count(ev.kind, outcome)
+                ev.outcome = outcome
+            snaps.append(self._snapshot())
+            if ev.kind == IMU:
+                continue
+            name = ev.mount.name
+            prev = last_outcome.get(name)
+            if prev is None or ev.stamp >= prev[0]:
+                last_outcome[name] = (ev.stamp, outcome)
+            if (outcome == "accepted" or outcome == "readmitted") and ev.stamp > last_fused.get(name, -1):
+                last_fused[name] = ev.stamp
+
+    def _process(self, ev: _Event) -> str:
+        kind = ev.kind
+        if not self._init:
+            return self._process_pre_init(ev)
+        ekf = self._ekf
+        rec = self._recorder
+        dt = (ev.stamp - self._t) / NS
+        ekf.predict(dt, self._accel, record_f=rec is not None)
+        self._t = ev.stamp
+        if rec is not None:
+            x_pred, p_pred = ekf.x, ekf.P
+        if kind == IMU:
+            z = ev.z
+            self._accel = (z[0], z[1])
+            self._last_gyro = z[2]
+            res = ekf.update_yaw_rate(z[2], self._gyro_var, self._imu_mount)
+        else:
+            res = ekf.update(kind, ev.z, ev.r, ev.mount)
+        if rec is not None:
+            rec(ev.key, ev.stamp, kind, x_pred, p_pred, ekf.last_f, ekf.x, ekf.P)
+        return _outcome(res)
+
+    def _process_pre_init(self, ev: _Event) -> str:
+        kind = ev.kind
+        if kind == IMU:
+            self._t = ev.stamp
+            self._accel = (ev.z[0], ev.z[1])
+            self._last_gyro = ev.z[2]
+        elif kind == "heading":
+            self._pre_heading = (ev.stamp, wrap_angle(ev.z[0] - ev.mount.angle))
+        elif kind == "gnss":
+            self._initialise(ev)
+            return "accepted"
+        return "pre_init"
+
+    def _initialise(self, ev: _Event) -> None:
+        """Start at the first GNSS fix, with the latest heading when one is recent enough (eq. 4.19)."""
+        sig = self.config.initial
+        ph = self._pre_heading
+        known = ph is not None and ev.stamp - ph[0] <= self._init_age_ns
+        theta = ph[1] if known else 0.0
+        dim = self._ekf.dim
+        x = np.zeros(dim)
+        c, s = math.cos(theta), math.sin(theta)
+        sx, sy = ev.mount.p
+        x[PX] = ev.z[0] - (c * sx - s * sy)
+        x[PY] = ev.z[1] - (s * sx + c * sy)
+        x[TH] = theta
+        x[YR] = self._last_gyro
+        p0 = sig.covariance(dim, heading_known=known)
+        p0[PX, PX] += ev.r[0, 0]
+        p0[PY, PY] += ev.r[1, 1]
+        if not known:  # the lever arm's direction is unknown too
+            p0[PX, PX] += sx * sx + sy * sy
+            p0[PY, PY] += sx * sx + sy * sy
+        self._ekf.reset(x, p0)
+        self._t = ev.stamp
+        self._init = True
+        if self._recorder is not None:
+            e = self._ekf
+            self._recorder(ev.key, ev.stamp, ev.kind, e.x, e.P, np.eye(dim), e.x, e.P)
+
+    def _snapshot(self) -> tuple:
+        e = self._ekf
+        return (self._t, e.x, e.P, e.rejections, self._accel, self._init, self._pre_heading, self._last_gyro)
+
+    def _restore(self, snap: tuple) -> None:
+        e = self._ekf
+        self._t, e.x, e.P, e.rejections, self._accel, self._init, self._pre_heading, self._last_gyro = snap
+
+    def _prune(self) -> None:
+        """Finalise and drop events older than the window (the last dropped one becomes the base)."""
+        self.process_pending()
+        assert self._newest is not None
+        j = bisect_left(self._keys, (self._newest - self._window_ns,))
+        if j == 0:
+            return
+        if self._on_final is not None:
+            for ev, snap in zip(self._events[:j], self._snaps[:j], strict=True):
+                if snap[5]:
+                    self._on_final(ev.stamp, ev.kind, snap[1], snap[2])
+        self._base = self._snaps[j - 1]
+        for k in self._keys[:j]:
+            self._keyset.discard(k)
+        del self._keys[:j], self._events[:j], self._snaps[:j]
+
+    def finalise(self) -> None:
+        """Process and hand every remaining event to on_final (end of an offline run)."""
+        self.process_pending()
+        if self._on_final is not None:
+            for ev, snap in zip(self._events, self._snaps, strict=True):
+                if snap[5]:
+                    self._on_final(ev.stamp, ev.kind, snap[1], snap[2])
+        if self._snaps:
+            self._base = self._snaps[-1]
+        self._keyset.clear()
+        self._keys.clear()
+        self._events.clear()
+        self._snaps.clear()
+
+    # ------------------------------------------------------------ output
+
+    @property
+    def initialised(self) -> bool:
+        self.process_pending()
+        return self._init
+
+    def estimate(self) -> Estimate:
+        """Posterior after the newest event: (stamp, x, P)."""
+        self.process_pending()
+        if not self._init or self._t is None:
+            raise FusionError("the filter is not initialised yet (waiting for a GNSS fix)")
+        return Estimate(self._t, self._ekf.x.copy(), self._ekf.P.copy(), self._t, self._accel)
+
+    def state_at(self, stamp_ns: int) -> Estimate:
+        """The estimate predicted to stamp_ns (from the last event at or before it), filter unchanged."""
+        self.process_pending()
+        stamp = _stamp(stamp_ns)
+        if self._t is not None and stamp >= self._t:
+            snap = self._snapshot()
+        else:
+            i = bisect_right(self._keys, (stamp, math.inf))
+            snap = self._snaps[i - 1] if i > 0 else self._base
+        t, x, p, _, accel, init = snap[:6]
+        if not init or t is None or stamp < t:
+            raise FusionError(f"no estimate at {stamp} (not initialised or older than the history)")
+        ekf = self._ekf
+        saved = ekf.x, ekf.P
+        try:
+            ekf.x, ekf.P = x, p
+            ekf.predict((stamp - t) / NS, accel)
+            return Estimate(stamp, ekf.x, ekf.P, t, accel)
+        finally:
+            ekf.x, ekf.P = saved
+
+    def counters(self) -> dict[str, dict[str, int]]:
+        """Per kind: accepted, readmitted, gated, pre_init, late_rejected, duplicates, invalid, future_rejected."""
+        self.process_pending()
+        return {k: dict(v) for k, v in self._counts.items()}
+
+    def last_outcomes(self) -> dict[str, tuple[int, str]]:
+        """Per sensor name: (stamp, outcome) of its newest processed event (accepted, gated, ...)."""
+        self.process_pending()
+        return self._last_outcome
+
+    def last_fused(self) -> dict[str, int]:
+        """Per sensor name: the newest stamp whose measurement was accepted (or re-admitted)."""
+        self.process_pending()
+        return self._last_fused
+
+    def last_stamps(self) -> dict[str, int]:
+        """Newest admitted stamp per sensor name."""
+        return dict(self._last_stamp)
+
+    def stale_sensors(self, now_ns: int, timeouts: Mapping[str, float]) -> list[str]:
+        """Sensors (by name) whose newest admitted stamp is older than their timeout (s), or never seen."""
+        now = _stamp(now_ns)
+        out = []
+        for name, timeout in timeouts.items():
+            last = self._last_stamp.get(name)
+            if last is None or now - last > timeout * NS:
+                out.append(name)
+        return sorted(out)
+
+    def _reject(self, kind: str, what: str) -> None:
+        self.last_rejection = what
+        self._count(kind, what)
+
+    def _count(self, kind: str, what: str, n: int = 1) -> None:
+        c = self._counts.get(kind)
+        if c is None:
+            c = self._counts[kind] = dict.fromkeys(OUTCOMES + REJECTIONS, 0)
+        c[what] += n
+
+
+def _outcome(res: UpdateResult) -> str:
+    if not res.accepted:
+        return "gated"
+    return "readmitted" if res.readmitted else "accepted"
+
+
+def _stamp(stamp_ns: Any) -> int:
+    if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, int | np.integer):
+        raise FusionError(f"stamps are integer nanoseconds, got {type(stamp_ns).__name__}")
+    return int(stamp_ns)
+
+
+def _vector(v: Any, dim: int, what: str) -> np.ndarray:
+    try:
+        a = np.asarray(v, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as e:
+        raise FusionError(f"{what} is not numeric: {v!r}") from e
+    if a.shape != (dim,):
+        raise FusionError(f"{what} needs {dim} values, got shape {np.shape(v)}")
+    return a
+
+
+def _covariance(r: Any, dim: int) -> np.ndarray:
+    try:
+        a = np.asarray(r, dtype=float)
+    except (TypeError, ValueError) as e:
+        raise FusionError(f"R is not numeric: {r!r}") from e
+    if a.ndim == 0:
+        return np.eye(dim) * float(a)
+    if a.shape == (dim,):
+        return np.diag(a)
+    if a.shape != (dim, dim):
+        raise FusionError(f"R needs shape ({dim},{dim}), ({dim},) or a scalar, got {a.shape}")
+    return a if dim == 1 else 0.5 * (a + a.T)

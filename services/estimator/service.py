@@ -1,0 +1,103 @@
+"""The estimator service's builder: settings and sensor geometry from the car config, the core, no sources.
+
+[services.estimator] overrides any EstimatorSettings field by name (e.g. output_rate_hz, history_s,
+gnss_std_inflation, wheel_slip_abs_mps, timeouts_s = {imu = 0.02, ...}); the noise defaults come from
+[noise.imu], [noise.gnss], [noise.correvit], [noise.wheels].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from services.estimator.core import EstimatorCore, EstimatorSettings, Geometry
+from services.estimator.ekf_model import InitialSigmas
+from services.runtime.carconfig import CarConfig, ConfigError
+from services.runtime.core import ServiceCore
+from services.runtime.node import Source
+
+G = 9.80665
+IMU_RATE_HZ = 800.0
+SECTION = "services.estimator"
+
+
+def geometry_from_config(config: CarConfig) -> Geometry:
+    """Mountings in body; wheel centres from [vehicle] (CAD: front axle x = 0, rear x = wheelbase, y right)."""
+    g1, g2 = config.mounting("gnss1").xy, config.mounting("gnss2").xy
+    base = g2 - g1
+    if float(np.hypot(*base)) < 0.05:
+        raise ConfigError("mounting.gnss2.cad_xyz", "the antenna baseline is shorter than 5 cm")
+    cv = config.mounting("correvit")
+    wb = config.get("vehicle.wheelbase_m", float)
+    tf, tr = config.get("vehicle.track_front_m", float), config.get("vehicle.track_rear_m", float)
+    z = config.get("vehicle.ground_cad_z", float)
+    cad = [(0.0, -tf / 2), (0.0, tf / 2), (wb, -tr / 2), (wb, tr / 2)]  # fl, fr, rl, rr (CAD y points right)
+    wheels = tuple(tuple(float(v) for v in config.cad_to_body(np.array([x, y, z]))[:2]) for x, y in cad)
+    return Geometry(
+        gnss=((float(g1[0]), float(g1[1])), (float(g2[0]), float(g2[1]))),
+        heading_angle=math.atan2(base[1], base[0]),
+        correvit=(float(cv.xy[0]), float(cv.xy[1])),
+        correvit_angle=cv.yaw,
+        wheels=wheels,  # type: ignore[arg-type]
+        wheel_radius=config.get("vehicle.wheel_radius_m", float),
+    )
+
+
+def settings_from_config(config: CarConfig) -> EstimatorSettings:
+    n = config.get
+    noise: dict[str, Any] = {
+        "accel_density": n("noise.imu.accel_density_mg_rthz", float, 0.14) * 1e-3 * G,
+        "gyro_sigma": math.radians(n("noise.imu.gyro_density_dps_rthz", float, 0.0035)) * math.sqrt(IMU_RATE_HZ),
+        "q_bg": math.radians(n("noise.imu.gyro_bias_walk_dps_rthz", float, 0.0005)) ** 2,
+        "heading_std_floor_rad": math.radians(n("noise.gnss.heading_std_deg", float, 0.3)) * 0.5,
+        "correvit_speed_rel": n("noise.correvit.speed_rel", float, 0.002),
+        "correvit_angle_std_rad": math.radians(n("noise.correvit.angle_std_deg", float, 0.2)),
+        "wheel_std_radps": n("noise.wheels.omega_std_radps", float, 0.05),
+    }
+    over = dict(config.section(SECTION))
+    fields = {f.name: f for f in dataclasses.fields(EstimatorSettings)}
+    values: dict[str, Any] = dict(noise)
+    for key, v in over.items():
+        if key not in fields:
+            raise ConfigError(f"{SECTION}.{key}", f"unknown setting; known: {', '.join(sorted(fields))}")
+        values[key] = _coerce(key, v, getattr(EstimatorSettings(), key))
+    s = EstimatorSettings(**values)
+    if s.output_delay_s >= s.history_s:
+        raise ConfigError(f"{SECTION}.output_delay_s", "must be shorter than history_s")
+    return s
+
+
+def _coerce(key: str, v: Any, default: Any) -> Any:
+    where = f"{SECTION}.{key}"
+    if isinstance(default, bool):
+        if not isinstance(v, bool):
+            raise ConfigError(where, f"expected true/false, got {v!r}")
+        return v
+    if isinstance(default, int | float):
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+            raise ConfigError(where, f"expected a non-negative number, got {v!r}")
+        return type(default)(v)
+    if isinstance(default, dict):
+        if not isinstance(v, dict) or not all(isinstance(x, int | float) and x > 0 for x in v.values()):
+            raise ConfigError(where, "expected a table of positive numbers")
+        return {**default, **{k: float(x) for k, x in v.items()}}
+    if isinstance(default, InitialSigmas):
+        if not isinstance(v, dict):
+            raise ConfigError(where, "expected a table")
+        try:
+            return InitialSigmas(**{k: float(x) for k, x in v.items()})
+        except TypeError as e:
+            raise ConfigError(where, str(e)) from None
+    raise ConfigError(where, "cannot be set from the config")
+
+
+def build_core(config: CarConfig, event_log: list | None = None) -> EstimatorCore:
+    return EstimatorCore(settings_from_config(config), geometry_from_config(config), event_log)
+
+
+def build(config: CarConfig) -> tuple[ServiceCore, Sequence[Source]]:
+    return build_core(config), ()

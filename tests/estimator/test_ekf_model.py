@@ -1,0 +1,128 @@
+"""Analytic Jacobians of the process and every measurement vs central differences."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.estimator.ekf_model import (
+    MEASUREMENTS,
+    TH,
+    InitialSigmas,
+    ModelError,
+    SensorMount,
+    discrete_step,
+    f_continuous,
+    jacobian_continuous,
+    measure,
+    wrap_angle,
+)
+
+RNG = np.random.default_rng(7)
+MOUNTS = {
+    "gnss": SensorMount("ant", (-0.5, 0.45)),
+    "heading": SensorMount("hdg", angle=0.3),
+    "correvit": SensorMount("cv", (1.2, -0.1), angle=0.04),
+    "wheel": SensorMount("fl", (0.9, 0.6), angle=0.2, radius=0.23),
+    "yaw_rate": SensorMount("imu"),
+}
+
+
+def random_states(dim: int) -> list[np.ndarray]:
+    out = []
+    for theta in (math.pi - 1e-3, -math.pi + 1e-3, 0.7, -2.0, 3.1):
+        x = RNG.normal(0.0, 3.0, dim)
+        x[TH] = theta
+        x[3] = RNG.uniform(-5, 25)
+        out.append(x)
+    return out
+
+
+def numeric_jacobian(fn, x: np.ndarray, angular_rows: tuple[int, ...] = (), eps: float = 1e-6) -> np.ndarray:
+    cols = []
+    for i in range(len(x)):
+        d = np.zeros(len(x))
+        d[i] = eps
+        diff = np.asarray(fn(x + d)) - np.asarray(fn(x - d))
+        for r in angular_rows:
+            diff[r] = wrap_angle(diff[r])
+        cols.append(diff / (2 * eps))
+    return np.array(cols).T
+
+
+def test_wrap_angle_range() -> None:
+    assert wrap_angle(math.pi) == pytest.approx(math.pi)
+    assert wrap_angle(-math.pi) == pytest.approx(math.pi)
+    assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
+    assert wrap_angle(-7.0) == pytest.approx(-7.0 + 2 * math.pi)
+
+
+@pytest.mark.parametrize("dim", [6, 7])
+def test_continuous_jacobian(dim: int) -> None:
+    acc = (0.7, -1.3)
+    for x in random_states(dim):
+        num = numeric_jacobian(lambda s: f_continuous(s, acc), x)
+        np.testing.assert_allclose(jacobian_continuous(x), num, atol=1e-7)
+
+
+@pytest.mark.parametrize("dim", [6, 7])
+def test_discrete_jacobian_is_exact(dim: int) -> None:
+    acc, dt = (0.7, -1.3), 0.02
+    for x in random_states(dim):
+        _, f = discrete_step(x, acc, dt)
+        num = numeric_jacobian(lambda s: discrete_step(s, acc, dt)[0], x, angular_rows=(TH,))
+        np.testing.assert_allclose(f, num, atol=1e-7)
+
+
+def test_discrete_step_matches_continuous_for_small_dt() -> None:
+    x = np.array([1.0, 2.0, 3.1, 12.0, -0.4, 0.6])
+    acc = (0.5, 7.0)
+    xn, f = discrete_step(x, acc, 1e-4)
+    rate = (xn - x) / 1e-4
+    rate[TH] = wrap_angle(xn[TH] - x[TH]) / 1e-4
+    np.testing.assert_allclose(rate, f_continuous(x, acc), atol=2e-3)
+    np.testing.assert_allclose(f, np.eye(6) + jacobian_continuous(x) * 1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", sorted(MEASUREMENTS))
+@pytest.mark.parametrize("dim", [6, 7])
+def test_measurement_jacobians(kind: str, dim: int) -> None:
+    mount = MOUNTS[kind]
+    for x in random_states(dim):
+        _, h = measure(kind, x, mount)
+        ang = (0,) if kind == "heading" else ()
+        num = numeric_jacobian(lambda s: measure(kind, s, mount)[0], x, angular_rows=ang)
+        np.testing.assert_allclose(h, num, atol=1e-7)
+
+
+def test_measurement_values() -> None:
+    x = np.array([10.0, -5.0, math.pi / 2, 8.0, 0.5, 0.4])
+    z, _ = measure("gnss", x, SensorMount("a", (-0.5, 0.5)))
+    np.testing.assert_allclose(z, [10.0 - 0.5, -5.0 - 0.5])  # heading north: body x -> north, y -> west
+    z, _ = measure("correvit", x, SensorMount("c", (1.2, 0.0)))
+    np.testing.assert_allclose(z, [8.0, 0.5 + 0.4 * 1.2])
+    z, _ = measure("wheel", x, SensorMount("rl", (-0.6, 0.6), radius=0.25))
+    assert z[0] == pytest.approx((8.0 - 0.4 * 0.6) / 0.25)
+    z, _ = measure("heading", x, SensorMount("h", angle=math.pi))
+    assert z[0] == pytest.approx(-math.pi / 2)
+    xb = np.append(x, 0.01)
+    z, _ = measure("yaw_rate", xb, SensorMount("imu"))
+    assert z[0] == pytest.approx(0.41)
+
+
+def test_bad_model_input() -> None:
+    x = np.zeros(6)
+    with pytest.raises(ModelError):
+        measure("lidar", x, SensorMount("l"))
+    with pytest.raises(ModelError):
+        measure("wheel", x, SensorMount("w", (1.0, 0.5)))  # no radius
+    with pytest.raises(ModelError):
+        SensorMount.coerce({"p": (1.0,)}, "gnss")
+
+
+def test_initial_covariance() -> None:
+    p = InitialSigmas(p=0.5, theta=0.1, v=2.0, r=0.3, bg=0.01).covariance(7)
+    np.testing.assert_allclose(np.diag(p), [0.25, 0.25, 0.01, 4.0, 4.0, 0.09, 1e-4])
+    assert np.count_nonzero(p - np.diag(np.diag(p))) == 0
