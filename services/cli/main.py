@@ -25,11 +25,20 @@ def build_parser() -> argparse.ArgumentParser:
     slam_cli.register(sub)
     viewer_cli.register(sub)
     calibrate_cmds.register(sub)
+    _register_health(sub)
     service_cmds.register(sub)
     transport_cmds.register(sub)
     bench_cmds.register(sub)
     decode_cmds.register(sub)
     return ap
+
+
+def _register_health(sub: argparse._SubParsersAction) -> None:
+    from services.runtime import healthcheck
+
+    p = sub.add_parser("health", help="exit 0 when the named services' liveliness tokens are up")
+    healthcheck.add_arguments(p)
+    p.set_defaults(func=healthcheck.run)
 
 
 def main(argv: list[str] | None = None) -> int:
