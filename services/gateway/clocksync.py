@@ -31,6 +31,7 @@ from typing import Any
 from services.common.timebase import NS_PER_S, gps_ns
 
 PPS_LABEL_TOLERANCE_NS = 100_000_000  # a pulse further than this from a predicted whole second is spurious
+MAX_DRIFT = 1e-3  # 1000 ppm: far beyond any quartz; a fitted drift above it means inconsistent samples
 
 
 class ClockSyncError(RuntimeError):
@@ -229,6 +230,12 @@ class ClockSync:
         mx, my = sum(xs) / n, sum(ys) / n
         sxx = sum((x - mx) ** 2 for x in xs)
         b = sum((x - mx) * (y - my) for x, y in zip(xs, ys, strict=True)) / sxx if n > 1 and sxx > 0 else 0.0
+        if abs(b) > MAX_DRIFT:
+            # no crystal drifts this much: the samples disagree (a clock step or garbage); start again from
+            # the newest sample rather than extrapolate a fit that maps the clock backwards
+            self.counters["implausible_drift"] += 1
+            self._samples = deque([self._samples[-1]], maxlen=self._samples.maxlen)
+            xs, ys, n, mx, my, b = [0.0], [0.0], 1, 0.0, 0.0, 0.0
         a = my - b * mx
         self._fit = (rx_ref, gps_ref, a, b)
         self._rms = math.sqrt(sum((y - a - b * x) ** 2 for x, y in zip(xs, ys, strict=True)) / n) if n > 2 else 0.0

@@ -179,3 +179,13 @@ def test_fed_by_decoded_frames():
         cs.on_decoded(dec.decode(bus, ident, data, rx_of(t) + 1))
     assert cs.quality().synced
     assert np.abs(errors_ns(cs, 30)).max() < 50_000
+
+
+def test_inconsistent_samples_never_map_the_clock_backwards():
+    """Found by tests/gateway/fuzz_can.py (seed 7, frame 132,558): pulses whose labels disagree with their
+    receive times fitted a drift of -100 % and quality() divided by zero. A fit beyond any quartz's drift
+    now restarts from the newest sample; the same fuzz run passes the frame that crashed it."""
+    from tests.gateway.fuzz_can import run
+
+    c = run(132_600, seed=7)
+    assert c["frames"] == 132_600 and c.get("core.handler_errors", 0) == 0
