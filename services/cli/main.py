@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from services.cli import bench_cmds, calibrate_cmds, decode_cmds, run_cmd, service_cmds, transport_cmds
-from services.estimator import cli as estimator_cli
+from services.pipeline import cli as pipeline_cli
 from services.sim import cli as sim_cli
 from services.slam import cli as slam_cli
 from services.viewer import cli as viewer_cli
@@ -21,7 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     run_cmd.register(sub)
     sim_cli.register(sub)
-    estimator_cli.register(sub)
+    pipeline_cli.register(sub)
     slam_cli.register(sub)
     viewer_cli.register(sub)
     calibrate_cmds.register(sub)

@@ -89,24 +89,25 @@ def cmd_run(args: argparse.Namespace) -> int:
     }
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps(summary, indent=2))
-    report = _report(mcap_path, run_dir)
+    report = _report(mcap_path, run_dir, args.config)
     if report is not None:
         print(report)
     return 0 if sim_child.finished or args.duration else 1
 
 
-def _report(mcap_path: Path, run_dir: Path) -> str | None:
-    """The estimator's evaluation against the truth (and the baselines), as a table; JSON in report.json."""
-    from services.estimator.eval import EvalError, evaluate, format_table, public
+def _report(mcap_path: Path, run_dir: Path, config_path: str | None) -> str | None:
+    """The whole stack (estimator + baselines, lidar, slam) against the truth, as tables; JSON in report.json."""
+    from services.pipeline.report import EvalError, format_report, full_report, public
+    from services.runtime import carconfig
 
     if not mcap_path.exists():
         return None
     try:
-        report = evaluate(list(mcap_io.read_records(mcap_path)))
+        report = full_report(mcap_io.read_records(mcap_path), carconfig.load(config_path))
     except EvalError as e:
         return f"no evaluation: {e}"
     (run_dir / "report.json").write_text(json.dumps(public(report), indent=2))
-    return format_table(report)
+    return format_report(report)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
