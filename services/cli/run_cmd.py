@@ -37,7 +37,9 @@ def _progress(sup) -> str | None:
         return "waiting for the simulator ..."
     d = sim.health.details
     rates = {c.name: round(sum(c.health.out_rates.values())) for c in sup.children if c.health}
-    return (f"lap {int(d.get('lap', 0))}  sim time {d.get('sim_s', 0.0):6.1f} s  "
+    lag = d.get("lag_ms", 0.0)
+    warn = f"  (simulator {lag:.0f} ms behind real time: machine overloaded)" if lag > 50 else ""
+    return (f"lap {int(d.get('lap', 0))}  sim time {d.get('sim_s', 0.0):6.1f} s{warn}  "
             f"out msg/s {' '.join(f'{k}={v}' for k, v in rates.items())}")
 
 
@@ -60,6 +62,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         "sim.lidar": not args.no_lidar,
         "sim.faults": args.fault,
         "sim.speed": args.speed,
+        # the simulated Ouster's clock is known exactly (like a PTP-synced sensor): the lidar maps its stamps
+        # with it, so a simulator that falls behind real time on a loaded machine does not skew them
+        "services.lidar.clock.mode": "fixed",
     }
     services = [s for s in PIPELINE if s in registry.BUILDERS]
     print(f"fsd run: {args.track}, router {endpoint}, services sim + {', '.join(services)}, recording to {mcap_path}",

@@ -59,7 +59,8 @@ def from_config(cfg: CarConfig, **overrides: object) -> LidarSettings:
                         min_latency_ns=round(float(clock_t.pop("min_latency_ms", 0.0)) * 1e6))
     if mode == "fixed":
         clock = replace(clock, offset_ns=round(cfg.get("clocks.ouster_offset_s", float, 0.0) * NS_PER_S),
-                        drift_ppm=cfg.get("clocks.ouster_drift_ppm", float, 0.0))
+                        drift_ppm=cfg.get("clocks.ouster_drift_ppm", float, 0.0),
+                        ref_ns=round(cfg.get("clocks.ouster_ref_gps_s", float, 0.0) * NS_PER_S))
     if clock_t:
         raise ConfigError(f"{SECTION}.clock", f"unknown keys {sorted(clock_t)}")
     colour_t = dict(cfg.section(f"{SECTION}.colour"))

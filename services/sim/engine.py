@@ -102,7 +102,8 @@ class SimEngine:
             else:
                 from services.sim.lidar_sim import LidarSimConfig
 
-                cfg = LidarSimConfig.from_car_config(self.cfg, clock_ref_ns=self.epoch_ns)
+                ref = round(self.cfg.get("clocks.ouster_ref_gps_s", float, self.epoch_ns / NS_PER_S) * NS_PER_S)
+                cfg = LidarSimConfig.from_car_config(self.cfg, clock_ref_ns=ref)
                 self.lidar = LidarSim(cfg, self.track.cones_xy, self.track.colours, self.seed)
 
     def _lla(self, enu: np.ndarray) -> tuple[float, float, float]:

@@ -18,7 +18,7 @@ import time
 from collections.abc import Callable
 
 from schemas import Message
-from services.common.timebase import unix_to_gps_ns
+from services.common.timebase import NS_PER_S, unix_to_gps_ns
 from services.sim.engine import SimEngine
 
 log = logging.getLogger("fsd.sim")
@@ -95,15 +95,22 @@ class LiveSim:
 
     def __call__(self, emit: Callable[[str, Message], None], stop: threading.Event) -> None:
         self.transports = LiveTransports(self.config)
-        epoch = unix_to_gps_ns(time.time_ns()) // 1_000_000 * 1_000_000
+        # The run starts at the next whole second after the engine is built, so that the simulated devices' GPS
+        # time is the host's GPS time (building the engine takes a fraction of a second).
+        epoch = (unix_to_gps_ns(time.time_ns()) // NS_PER_S + 2) * NS_PER_S
         self.engine = engine = self.make_engine(epoch)
-        wall0 = time.monotonic_ns()
+        wait_ns = epoch - unix_to_gps_ns(time.time_ns())
+        if wait_ns > 0:
+            time.sleep(wait_ns / 1e9)
+        wall0 = time.monotonic_ns() - (unix_to_gps_ns(time.time_ns()) - epoch)
+        self.lag_ns = 0
         try:
             for e in engine.emissions():
                 if stop.is_set():
                     break
                 due = wall0 + (e.t_ns - epoch) / self.speed
                 delay = (due - time.monotonic_ns()) / 1e9
+                self.lag_ns = max(0, int(-delay * 1e9))  # > 0: behind real time, the machine is overloaded
                 if delay > 0.0005:
                     time.sleep(delay)
                 if isinstance(e.payload, Message):
@@ -121,5 +128,6 @@ class LiveSim:
             return {}
         sc = e.scenario
         return {"sim_s": sc.t_ns / 1e9, "lap": float(sc.line.laps_done(sc.driver.s)), "done": float(sc.done),
+                "lag_ms": getattr(self, "lag_ns", 0) / 1e6,
                 **{f"sent.{k}": float(v) for k, v in (self.transports.counts if self.transports else {}).items()}}
 
