@@ -59,7 +59,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     counts: Counter[str] = Counter()
     t0 = time.monotonic()
     next_report = t0 + 1.0
-    meta = {"track": args.track, "laps": engine.scenario.line.lap_s and len(engine.scenario.line.lap_s),
+    meta = {"track": args.track, "laps": len(engine.scenario.line.lap_s),
             "seed": args.seed, "lidar": engine.lidar_enabled, "faults": ";".join(args.fault)}
     last_t = engine.epoch_ns
     with McapSink(args.output, compression=args.compression, metadata=meta) as sink:

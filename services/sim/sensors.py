@@ -8,7 +8,8 @@ Error models:
 - IMU: white noise (density * sqrt(rate)) plus a bias = initial offset + random walk (gyro and accel).
 - GNSS: per antenna white noise, plus a slowly varying error common to both antennas (first-order
   Gauss-Markov with time constant correlated_tau_s): the "slowly varying bias no on-board method can see".
-  Profiles: rtk (cm), sbas, standalone.
+  Profiles rtk (cm), sbas, standalone: [noise.gnss] <profile>_std_m is the total 1-sigma per axis (what the
+  receiver reports as pos_std), <profile>_correlated_std_m the shared part.
 - Dual-antenna heading: white noise heading_std_deg about the true baseline yaw.
 - INS solution (the VN-300's own filter): truth plus Gauss-Markov errors in position, velocity and yaw.
 - Correvit: speed error proportional to speed, angle error, at its mounting point and angle.
@@ -29,10 +30,10 @@ G = 9.80665
 NS = 1_000_000_000
 
 RATES_HZ = {"imu": 800.0, "ins": 400.0, "correvit": 250.0, "wheels": 100.0, "steering": 100.0, "brakes": 100.0}
-GNSS_PROFILES = {  # (per-antenna white sigma, common correlated sigma) [m], fix type, satellites
-    "rtk": (0.012, 0.015, 8, 18),
-    "sbas": (0.35, 0.8, 4, 14),
-    "standalone": (0.8, 2.0, 3, 11),
+GNSS_PROFILES = {  # fix type, satellites; the error sigmas come from [noise.gnss] <profile>_std_m (total) and
+    "rtk": (8, 18),  # <profile>_correlated_std_m (the share both antennas see)
+    "sbas": (4, 14),
+    "standalone": (3, 11),
 }
 FIX_RTK_FIXED, FIX_SBAS, FIX_3D = 8, 4, 3
 
@@ -104,10 +105,13 @@ class SensorSuite:
         self.mag_sigma = n("noise.imu.mag_std_gauss", float) * 1e-4
         # GNSS
         profile = n("noise.gnss.profile", str)
-        white, corr, self.fix_type, self.num_sats = GNSS_PROFILES[profile]
+        self.fix_type, self.num_sats = GNSS_PROFILES[profile]
+        total = n(f"noise.gnss.{profile}_std_m", float)
+        corr = min(total, n(f"noise.gnss.{profile}_correlated_std_m", float, 0.0))
+        white = math.sqrt(total * total - corr * corr)
         self.gnss_white = white
         self.gnss_common = GaussMarkov(self.rng["gnss"], corr, n("noise.gnss.correlated_tau_s", float), 3)
-        self.gnss_std = math.hypot(white, corr)
+        self.gnss_std = total
         self.heading_sigma = math.radians(n("noise.gnss.heading_std_deg", float))
         # INS solution of the device
         ri = self.rng["ins"]

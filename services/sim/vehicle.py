@@ -265,12 +265,17 @@ class Vehicle:
 
         fxb -= 0.5 * p.air_density * p.cda * vx * abs(vx)
         st.ax, st.ay, st.r_dot = fxb / m, fyb / m, mz / p.yaw_inertia
-        # --- body: semi-implicit Euler
+        # --- body: explicit velocities, then the pose by the trapezoid rule over the step, so that the pose at
+        # the step's end is the integral of the velocities the sensors see (interpolated linearly in between);
+        # a semi-implicit pose update would run half a step ahead of the gyro and the Correvit
         st.vx = vx + dt * (st.ax + r * vy)
         st.vy = vy + dt * (st.ay - r * vx)
         st.r = r + dt * st.r_dot
-        st.yaw += dt * st.r
-        c, s = math.cos(st.yaw), math.sin(st.yaw)
-        st.x += dt * (st.vx * c - st.vy * s)
-        st.y += dt * (st.vx * s + st.vy * c)
+        yaw0 = st.yaw
+        st.yaw += dt * 0.5 * (r + st.r)
+        ym = 0.5 * (yaw0 + st.yaw)
+        vxm, vym = 0.5 * (vx + st.vx), 0.5 * (vy + st.vy)
+        c, s = math.cos(ym), math.sin(ym)
+        st.x += dt * (vxm * c - vym * s)
+        st.y += dt * (vxm * s + vym * c)
         return st
