@@ -47,6 +47,7 @@ WHEEL_NAMES = ("wheel_fl", "wheel_fr", "wheel_rl", "wheel_rr")
 # release order of inputs sharing a stamp: the process input first, steering and Correvit before the wheels
 RANK = {"imu": 0, "enu_ref": 1, "heading": 2, "gnss1": 3, "gnss2": 4, "correvit": 5, "steering": 6, "wheels": 7}
 INPUTS = tuple(RANK)
+IN_KEYS = {name: f"in.{name}" for name in INPUTS}
 TIMEOUT_FLAGS = {
     "imu": StateFlags.IMU_TIMEOUT,
     "gnss1": StateFlags.GNSS1_TIMEOUT,
@@ -56,6 +57,9 @@ TIMEOUT_FLAGS = {
     "wheels": StateFlags.WHEELS_TIMEOUT,
 }
 UNINIT_COV = 1e6  # variance published before initialisation
+# plain ints: IntFlag arithmetic costs an enum construction per operation, per output tick
+DEAD_RECKONING, GNSS_OUTLIER, WHEEL_SLIP = (int(f) for f in (StateFlags.DEAD_RECKONING, StateFlags.GNSS_OUTLIER,
+                                                             StateFlags.WHEEL_SLIP))
 
 
 @dataclass(frozen=True)
@@ -80,6 +84,10 @@ class EstimatorSettings:
     max_future_s: float = 1.0
     reset_after_rejections: int = 400  # consecutive late/future messages that mean the time line jumped
     gyro_bias: bool = True
+    # the GNSS error both antennas share: a 2-state first-order Gauss-Markov bias (defaults: [noise.gnss])
+    gnss_bias: bool = True
+    gnss_bias_std_m: float = 0.015
+    gnss_bias_tau_s: float = 60.0
     # process
     accel_density: float = 0.14e-3 * 9.80665  # m/s^2/sqrt(Hz)
     gyro_sigma: float = math.radians(0.0035) * math.sqrt(800.0)  # rad/s per sample
@@ -92,6 +100,8 @@ class EstimatorSettings:
     # measurements
     gnss_std_floor_m: float = 0.01
     gnss_std_inflation: float = 1.0
+    # the receiver's pos_std covers its whole error: with the bias state, R is what the bias leaves of it
+    gnss_std_includes_bias: bool = True
     gnss_min_fix: int = int(GnssFixType.FIX_3D)
     heading_std_floor_rad: float = math.radians(0.05)
     correvit_speed_rel: float = 0.002
@@ -108,10 +118,12 @@ class EstimatorSettings:
 
     def fusion_config(self) -> FusionConfig:
         return FusionConfig(
-            noise=ProcessNoise(self.accel_density, self.q_v, self.q_r, self.q_bg),
+            noise=ProcessNoise(self.accel_density, self.q_v, self.q_r, self.q_bg, self.gnss_bias_std_m,
+                               self.gnss_bias_tau_s),
             gating=GatingConfig(probability=self.gate_probability, readmit_after=self.readmit_after),
             initial=self.initial,
             gyro_bias=self.gyro_bias,
+            gnss_bias=self.gnss_bias,
             gyro_sigma=self.gyro_sigma,
             window_s=self.history_s,
             max_future_s=self.max_future_s,
@@ -155,7 +167,11 @@ class EstimatorCore(ServiceCore):
         self._history = round(st.history_s * NS)
         self._future = round(st.max_future_s * NS)
         self._timeouts = {k: round(v * NS) for k, v in st.timeouts_s.items()}
+        self._timeout_list = tuple((name, int(flag), self._timeouts.get(name, NS))
+                                   for name, flag in TIMEOUT_FLAGS.items())
         self._dr_ns = round(st.dead_reckoning_s * NS)
+        self._gnss_floor2 = st.gnss_std_floor_m**2
+        self._gnss_bias_var = st.gnss_bias_std_m**2 if st.gnss_bias and st.gnss_std_includes_bias else 0.0
         self._gnss_mounts = tuple(SensorMount(f"gnss{i + 1}", p) for i, p in enumerate(g.gnss))
         self._heading_mount = SensorMount("heading", angle=g.heading_angle)
         self._correvit_mount = SensorMount("correvit", g.correvit, g.correvit_angle)
@@ -259,7 +275,7 @@ class EstimatorCore(ServiceCore):
     # ------------------------------------------------------------ ordering
 
     def _arrive(self, name: str, stamp: int, values: tuple, check: tuple) -> Sequence[Output]:
-        self.counts[f"in.{name}"] += 1
+        self.counts[IN_KEYS[name]] += 1
         if not all(map(math.isfinite, check)):
             self.reject(f"{name}.nan", "non-finite value")
             return ()
@@ -325,9 +341,9 @@ class EstimatorCore(ServiceCore):
             return
         if name == "gnss1" or name == "gnss2":
             mount = self._gnss_mounts[0 if name == "gnss1" else 1]
-            floor, k = st.gnss_std_floor_m, st.gnss_std_inflation
-            sn, se = max(floor, k * v[2]), max(floor, k * v[3])
-            self._add(name, "gnss", stamp, v[:2], (se * se, sn * sn), mount)
+            floor2, k, b2 = self._gnss_floor2, st.gnss_std_inflation, self._gnss_bias_var
+            sn, se = k * v[2], k * v[3]
+            self._add(name, "gnss", stamp, v[:2], (max(floor2, se * se - b2), max(floor2, sn * sn - b2)), mount)
         elif name == "heading":
             s = max(st.heading_std_floor_rad, v[1])
             self._add(name, "heading", stamp, v[:1], s * s, self._heading_mount)
@@ -424,27 +440,30 @@ class EstimatorCore(ServiceCore):
 
     def flags_at(self, tick: int) -> int:
         f = self.fusion
-        flags = 0
         if not f.initialised:
-            flags |= StateFlags.NOT_INITIALISED
-        last = self._last_in
-        for name, flag in TIMEOUT_FLAGS.items():
-            t = last.get(name)
-            if t is None or tick - t > self._timeouts.get(name, NS):
-                flags |= flag
+            return int(StateFlags.NOT_INITIALISED) | self._timeout_flags(tick)
+        flags = self._timeout_flags(tick)
         fused = f.last_fused()
-        newest_fix = max((fused.get(n, -1) for n in ("gnss1", "gnss2")), default=-1)
+        newest_fix = max(fused.get("gnss1", -1), fused.get("gnss2", -1))
         if newest_fix < 0 or tick - newest_fix > self._dr_ns:
-            flags |= StateFlags.DEAD_RECKONING
+            flags |= DEAD_RECKONING
         outcomes = f.last_outcomes()
-        o = [outcomes[n] for n in ("gnss1", "gnss2") if n in outcomes]
-        if o:
-            newest = max(s for s, _ in o)
-            if any(s == newest and res == "gated" for s, res in o):
-                flags |= StateFlags.GNSS_OUTLIER
+        o1, o2 = outcomes.get("gnss1"), outcomes.get("gnss2")
+        if o1 is not None or o2 is not None:
+            newest = max(o[0] for o in (o1, o2) if o is not None)
+            if any(o is not None and o[0] == newest and o[1] == "gated" for o in (o1, o2)):
+                flags |= GNSS_OUTLIER
         if self._wheel_slip:
-            flags |= StateFlags.WHEEL_SLIP
-        return int(flags)
+            flags |= WHEEL_SLIP
+        return flags
+
+    def _timeout_flags(self, tick: int) -> int:
+        last, flags = self._last_in, 0
+        for name, flag, timeout in self._timeout_list:
+            t = last.get(name)
+            if t is None or tick - t > timeout:
+                flags |= flag
+        return flags
 
     def state_message(self, tick: int) -> VehicleState:
         flags = self.flags_at(tick)

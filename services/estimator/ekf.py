@@ -1,4 +1,4 @@
-"""The EKF of thesis 4.2/4.3: predict with the IMU as input, Joseph-form updates, chi-square gating and a
+"""The EKF of thesis 4.2/4.3: predict with the IMU as input, updates (Joseph-form values), chi-square gating and a
 robust re-admission rule for heavy-tailed outliers.
 
 Robustness: a measurement whose NIS exceeds the chi-square gate of its kind is rejected (a GNSS multipath
@@ -20,13 +20,12 @@ from scipy.stats import chi2
 
 from services.estimator.ekf_model import (
     ANGULAR,
-    BASE_DIM,
-    BG,
     MEAS_DIM,
     TH,
     YR,
     ProcessNoise,
     SensorMount,
+    StateLayout,
     discrete_step,
     measure,
     wrap_angle,
@@ -64,7 +63,8 @@ class UpdateResult:
 
 
 class Ekf:
-    """State x (6 or 7 with `gyro_bias`), covariance P; predict(dt, accel) and update(kind, z, R, mount)."""
+    """State x (6, + 1 with `gyro_bias`, + 2 with `gnss_bias`: StateLayout), covariance P;
+    predict(dt, accel) and update(kind, z, R, mount)."""
 
     # rejections: consecutive gated measurements per sensor name; replaced on change, never mutated
 
@@ -74,18 +74,22 @@ class Ekf:
         gating: GatingConfig | None = None,
         gyro_bias: bool = False,
         max_dt_s: float = 0.01,
+        gnss_bias: bool = False,
     ) -> None:
         self.noise = noise or ProcessNoise()
         self.gating = gating or GatingConfig()
-        self.dim = BASE_DIM + (1 if gyro_bias else 0)
+        self.layout = StateLayout(gyro_bias, gnss_bias)
+        self.dim = self.layout.dim
+        self._bg = self.layout.bg
+        if gnss_bias and not (self.noise.gnss_bias_sigma > 0.0 and self.noise.gnss_bias_tau_s > 0.0):
+            raise EkfError("the GNSS bias state needs a positive sigma and tau")
         self.max_dt_s = max_dt_s
         self.x = np.zeros(self.dim)
         self.P = np.eye(self.dim)
         self.rejections: dict[str, int] = {}
-        self._q = self.noise.diagonal(self.dim)
         self._eye = np.eye(self.dim)
         self._f = np.eye(self.dim)
-        self._half_q: dict[float, np.ndarray] = {}
+        self._half_q: dict[float, tuple[np.ndarray, float]] = {}
         self._gates = {k: self.gating.gate(k, m) for k, m in MEAS_DIM.items()}
         self._readmit = {k: self.gating.readmit(k) for k in MEAS_DIM}
         self.last_f: np.ndarray = self._eye.copy()
@@ -114,22 +118,23 @@ class Ekf:
             return
         steps = 1 if dt_s <= self.max_dt_s else math.ceil(dt_s / self.max_dt_s - 1e-9)
         h = dt_s / steps
-        half = self._half_q.get(h)
-        if half is None:  # Qc dt/2 as a matrix, cached per step length (sensor periods repeat)
+        cached = self._half_q.get(h)
+        if cached is None:  # Qc dt/2 as a matrix and the bias decay, cached per step length (periods repeat)
             if len(self._half_q) >= 512:
                 self._half_q.clear()
-            half = self._half_q[h] = np.diag(self._q * (0.5 * h))
+            cached = self._half_q[h] = (np.diag(self.noise.half_q(self.dim, h)), self.noise.gnss_decay(h))
+        half, decay = cached
         # never mutate self.x / self.P in place: callers may hold them (snapshots)
         x, p, f = self.x, self.P, self._f
         if steps == 1 and not record_f:
-            x, f = discrete_step(x, accel_xy, h, f)
+            x, f = discrete_step(x, accel_xy, h, f, decay)
             p = f @ (p + half) @ f.T
             p += half
             self.x, self.P = x, p
             return
         f_total = self._eye.copy() if record_f else None
         for _ in range(steps):
-            x, f = discrete_step(x, accel_xy, h, f)
+            x, f = discrete_step(x, accel_xy, h, f, decay)
             p = f @ (p + half) @ f.T
             p += half
             if f_total is not None:
@@ -153,7 +158,7 @@ class Ekf:
     def update(
         self, kind: str, z: np.ndarray, r: np.ndarray, mount: SensorMount
     ) -> UpdateResult:
-        """Gated Joseph-form update; R is the m x m measurement covariance."""
+        """Gated update (the Joseph form's value for the optimal gain); R is the m x m measurement covariance."""
         y, h = self.innovation(kind, z, mount)
         if h.shape[0] == 1:
             return self._update_scalar(kind, float(y[0]), h[0], float(r[0, 0]), mount)
@@ -170,8 +175,8 @@ class Ekf:
             s_inv = _inv_small(h @ pht + r)
         k = pht @ s_inv
         x = self.x + k @ y
-        a = self._eye - k @ h
-        p = a @ p @ a.T + k @ r @ k.T
+        # for the optimal gain the Joseph form equals P - K S K^T = P - K (P H^T)^T; symmetrised on commit
+        p = p - k @ pht.T
         self._commit(x, p)
         return UpdateResult(True, nis, readmitted)
 
@@ -179,10 +184,11 @@ class Ekf:
         """The gyro's z = r (+ b_g) update (the most frequent one) without building H: P h is a column."""
         p = self.P
         x = self.x
-        if self.dim > BASE_DIM:
-            y = z - x[YR] - x[BG]
-            u = p[:, YR] + p[:, BG]
-            s = float(u[YR] + u[BG]) + r
+        bg = self._bg
+        if bg >= 0:
+            y = z - x[YR] - x[bg]
+            u = p[:, YR] + p[:, bg]
+            s = float(u[YR] + u[bg]) + r
         else:
             y = z - x[YR]
             u = p[:, YR]
@@ -194,8 +200,8 @@ class Ekf:
         if readmitted:
             h = np.zeros(self.dim)
             h[YR] = 1.0
-            if self.dim > BASE_DIM:
-                h[BG] = 1.0
+            if bg >= 0:
+                h[bg] = 1.0
             return self._update_scalar("yaw_rate", y, h, r, mount, nis)
         k = u * (1.0 / s)
         w = u * (1.0 / math.sqrt(s))

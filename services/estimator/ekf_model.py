@@ -1,12 +1,16 @@
 """Process and measurement models of the vehicle EKF (thesis section 4.3, eq. 4.13-4.24).
 
-State x = [p_x, p_y, theta, v_x, v_y, r] (+ optional gyro z-bias b_g): p, theta in `enu` (theta from east,
-CCW), v, r in `body` (x forward, y left, origin at the IMU). R(theta) = [[c, s], [-s, c]] maps enu -> body.
+State x = [p_x, p_y, theta, v_x, v_y, r] (+ optional gyro z-bias b_g) (+ optional GNSS position bias b_x, b_y):
+p, theta in `enu` (theta from east, CCW), v, r in `body` (x forward, y left, origin at the IMU), b in enu.
+R(theta) = [[c, s], [-s, c]] maps enu -> body. The layout follows from the dimension alone (StateLayout):
+6 none, 7 gyro bias (index 6), 8 GNSS bias (6, 7), 9 both (b_g at 6, b at 7, 8).
 
-Process (continuous): p' = R^T v, theta' = r, v' = a + [v_y r, -v_x r] + n_v, r' = n_r, b_g' = n_b, with the
-IMU specific force a (body x/y) as input.
+Process (continuous): p' = R^T v, theta' = r, v' = a + [v_y r, -v_x r] + n_v, r' = n_r, b_g' = n_g,
+b' = -b / tau + n_b (first-order Gauss-Markov, stationary sigma), with the IMU specific force a (body x/y) as
+input. The GNSS bias is the error both antennas of one receiver share (atmosphere, ephemeris, RTK base): it
+varies over tens of seconds, so treating it as white noise would make the filter overconfident.
 
-Measurement functions return (z_hat, H) with H the analytic Jacobian (m x n); `n` is 6 or 7 (bias state).
+Measurement functions return (z_hat, H) with H the analytic Jacobian (m x n).
 """
 
 from __future__ import annotations
@@ -30,6 +34,36 @@ class ModelError(ValueError):
 def wrap_angle(a: float) -> float:
     """Angle wrapped to (-pi, pi]."""
     return math.pi - (math.pi - a) % TWO_PI
+
+
+@dataclass(frozen=True)
+class StateLayout:
+    """Which optional states exist; bg / gb: index of the gyro bias / the first GNSS bias state (-1: none)."""
+
+    gyro_bias: bool = False
+    gnss_bias: bool = False
+
+    @property
+    def dim(self) -> int:
+        return BASE_DIM + self.gyro_bias + 2 * self.gnss_bias
+
+    @property
+    def bg(self) -> int:
+        return BASE_DIM if self.gyro_bias else -1
+
+    @property
+    def gb(self) -> int:
+        return BASE_DIM + self.gyro_bias if self.gnss_bias else -1
+
+    @classmethod
+    def of_dim(cls, dim: int) -> StateLayout:
+        layout = _LAYOUTS.get(dim)
+        if layout is None:
+            raise ModelError(f"no state layout has {dim} states (6 to 9)")
+        return layout
+
+
+_LAYOUTS = {lay.dim: lay for lay in (StateLayout(g, b) for g in (False, True) for b in (False, True))}
 
 
 @dataclass(frozen=True)
@@ -71,19 +105,40 @@ class ProcessNoise:
     accel_density: IMU accelerometer white noise (m/s^2/sqrt(Hz)); per-sample sigma = density * sqrt(rate).
     q_v: extra velocity random walk for model error, n_v (m^2/s^3). q_r: yaw-rate random walk, n_r (rad^2/s^3).
     q_bg: gyro bias random walk (rad^2/s^3), used with the bias state only.
+    gnss_bias_sigma (m), gnss_bias_tau_s (s): stationary sigma and time constant of the GNSS bias.
     """
 
     accel_density: float = 0.002
     q_v: float = 1e-3
     q_r: float = 0.5
     q_bg: float = 1e-8
+    gnss_bias_sigma: float = 0.015
+    gnss_bias_tau_s: float = 60.0
 
     def diagonal(self, dim: int) -> np.ndarray:
-        """Continuous noise PSD per state (zero on p and theta)."""
+        """Continuous noise PSD per state (zero on p and theta); 2 sigma^2 / tau on the GNSS bias."""
+        lay = StateLayout.of_dim(dim)
         q = [0.0, 0.0, 0.0, self.q_v + self.accel_density**2, self.q_v + self.accel_density**2, self.q_r]
-        if dim > BASE_DIM:
+        if lay.gyro_bias:
             q.append(self.q_bg)
+        if lay.gnss_bias:
+            q += [2.0 * self.gnss_bias_sigma**2 / self.gnss_bias_tau_s] * 2
         return np.array(q)
+
+    def gnss_decay(self, dt: float) -> float:
+        """exp(-dt / tau): the GNSS bias's transition over dt."""
+        return math.exp(-dt / self.gnss_bias_tau_s)
+
+    def half_q(self, dim: int, dt: float) -> np.ndarray:
+        """Q_h = Qc dt / 2 (diagonal) for predict_covariance's F (P + Q_h) F^T + Q_h. On the GNSS bias the
+        exact discrete value sigma^2 (1 - a^2) / (1 + a^2), a = gnss_decay(dt): the stationary variance is
+        then sigma^2 for every step length (the trapezoid alone would drift from it at long steps)."""
+        h = self.diagonal(dim) * (0.5 * dt)
+        gb = StateLayout.of_dim(dim).gb
+        if gb >= 0:
+            a2 = self.gnss_decay(dt) ** 2
+            h[gb:gb + 2] = self.gnss_bias_sigma**2 * (1.0 - a2) / (1.0 + a2)
+        return h
 
 
 @dataclass(frozen=True)
@@ -97,11 +152,15 @@ class InitialSigmas:
     r: float = 0.2
     bg: float = 0.02
 
-    def covariance(self, dim: int, heading_known: bool = True) -> np.ndarray:
+    def covariance(self, dim: int, heading_known: bool = True, gnss_bias: float = 0.0) -> np.ndarray:
+        """P_initial; gnss_bias: the GNSS bias's sigma (its stationary one: nothing is known at start)."""
+        lay = StateLayout.of_dim(dim)
         th = self.theta if heading_known else self.theta_unknown
         d = [self.p, self.p, th, self.v, self.v, self.r]
-        if dim > BASE_DIM:
+        if lay.gyro_bias:
             d.append(self.bg)
+        if lay.gnss_bias:
+            d += [gnss_bias, gnss_bias]
         return np.diag(np.square(d))
 
 
@@ -135,12 +194,13 @@ def jacobian_continuous(x: np.ndarray) -> np.ndarray:
 
 
 def discrete_step(
-    x: np.ndarray, accel: tuple[float, float], dt: float, f_out: np.ndarray | None = None
+    x: np.ndarray, accel: tuple[float, float], dt: float, f_out: np.ndarray | None = None, gnss_decay: float = 1.0
 ) -> tuple[np.ndarray, np.ndarray]:
     """One second-order step of the process over dt; returns (x_next, F) with F its exact Jacobian.
 
-    v is advanced by Euler, p by the midpoint rule with heading and velocity at dt/2. F is written into
-    f_out when given (it must be the identity outside the entries set here, as a fresh F from this function is).
+    v is advanced by Euler, p by the midpoint rule with heading and velocity at dt/2, a GNSS bias (dim 8, 9)
+    multiplied by gnss_decay (ProcessNoise.gnss_decay(dt)). F is written into f_out when given (it must be
+    the identity outside the entries set here, as a fresh F from this function is).
     """
     xl = x.tolist()  # plain floats: numpy scalar arithmetic is several times slower
     px, py, th, vx, vy, r = xl[:6]
@@ -151,8 +211,13 @@ def discrete_step(
     mx, my = vx + h * ax, vy + h * ay
     gx, gy = c * mx - s * my, s * mx + c * my  # midpoint velocity in enu
     xl[:5] = (px + gx * dt, py + gy * dt, wrap_angle(th + r * dt), vx + ax * dt, vy + ay * dt)
+    n = len(xl)
+    f = np.eye(n) if f_out is None else f_out
+    if n >= 8:
+        xl[-2] *= gnss_decay
+        xl[-1] *= gnss_decay
+        f[n - 2, n - 2] = f[n - 1, n - 1] = gnss_decay
     xn = np.array(xl)
-    f = np.eye(len(x)) if f_out is None else f_out
     hr = h * r
     f[0, 2] = -gy * dt
     f[0, 3] = (c + s * hr) * dt
@@ -185,11 +250,17 @@ MeasFn = Callable[[np.ndarray, SensorMount], tuple[np.ndarray, np.ndarray]]
 
 
 def h_gnss(x: np.ndarray, m: SensorMount) -> tuple[np.ndarray, np.ndarray]:
-    """Antenna position in enu: p + R(theta)^T p_s (eq. 4.20)."""
+    """Antenna position in enu: p + R(theta)^T p_s (eq. 4.20), + b when the GNSS bias state is present."""
+    n = len(x)
     c, s = math.cos(x[TH]), math.sin(x[TH])
     sx, sy = m.p
-    z = np.array([x[PX] + c * sx - s * sy, x[PY] + s * sx + c * sy])
-    jac = np.zeros((2, len(x)))
+    zx, zy = x[PX] + c * sx - s * sy, x[PY] + s * sx + c * sy
+    jac = np.zeros((2, n))
+    if n >= 8:
+        zx += x[n - 2]
+        zy += x[n - 1]
+        jac[0, n - 2] = jac[1, n - 1] = 1.0
+    z = np.array([zx, zy])
     jac[0, PX] = 1.0
     jac[1, PY] = 1.0
     jac[0, TH] = -s * sx - c * sy
@@ -241,7 +312,7 @@ def h_yaw_rate(x: np.ndarray, m: SensorMount) -> tuple[np.ndarray, np.ndarray]:
     jac = np.zeros((1, len(x)))
     jac[0, YR] = 1.0
     z = x[YR]
-    if len(x) > BASE_DIM:
+    if StateLayout.of_dim(len(x)).gyro_bias:
         jac[0, BG] = 1.0
         z += x[BG]
     return np.array([z]), jac

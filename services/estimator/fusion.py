@@ -52,6 +52,7 @@ class FusionConfig:
     gating: GatingConfig = field(default_factory=GatingConfig)
     initial: InitialSigmas = field(default_factory=InitialSigmas)
     gyro_bias: bool = False
+    gnss_bias: bool = False  # the GNSS position bias common to both antennas (sigma, tau in noise)
     gyro_sigma: float = 0.005  # rad/s, per IMU sample: R of the yaw-rate measurement
     imu_name: str = IMU
     window_s: float = 0.5
@@ -98,7 +99,7 @@ class FusionCore:
         self.config = cfg = config or FusionConfig()
         if cfg.window_s <= 0 or cfg.max_future_s <= 0:
             raise FusionError("window_s and max_future_s must be positive")
-        self._ekf = Ekf(cfg.noise, cfg.gating, cfg.gyro_bias, cfg.max_predict_dt_s)
+        self._ekf = Ekf(cfg.noise, cfg.gating, cfg.gyro_bias, cfg.max_predict_dt_s, cfg.gnss_bias)
         self._window_ns = int(cfg.window_s * NS)
         self._future_ns = int(cfg.max_future_s * NS)
         self._init_age_ns = int(cfg.init_heading_max_age_s * NS)
@@ -274,9 +275,15 @@ class FusionCore:
         x[PY] = ev.z[1] - (s * sx + c * sy)
         x[TH] = theta
         x[YR] = self._last_gyro
-        p0 = sig.covariance(dim, heading_known=known)
+        sb = self.config.noise.gnss_bias_sigma
+        p0 = sig.covariance(dim, heading_known=known, gnss_bias=sb)
         p0[PX, PX] += ev.r[0, 0]
         p0[PY, PY] += ev.r[1, 1]
+        gb = self._ekf.layout.gb
+        if gb >= 0:  # p = z - lever - b with b unknown: p's error is b's error with the opposite sign
+            for i in (PX, PY):
+                p0[i, i] += sb * sb
+                p0[i, gb + i] = p0[gb + i, i] = -sb * sb
         if not known:  # the lever arm's direction is unknown too
             p0[PX, PX] += sx * sx + sy * sy
             p0[PY, PY] += sx * sx + sy * sy

@@ -2,7 +2,9 @@
 
 [services.estimator] overrides any EstimatorSettings field by name (e.g. output_rate_hz, history_s,
 gnss_std_inflation, wheel_slip_abs_mps, timeouts_s = {imu = 0.02, ...}); the noise defaults come from
-[noise.imu], [noise.gnss], [noise.correvit], [noise.wheels].
+[noise.imu], [noise.gnss], [noise.correvit], [noise.wheels]. The GNSS bias state (gnss_bias_std_m,
+gnss_bias_tau_s) defaults to the active profile's common error, [noise.gnss] <profile>_correlated_std_m (or,
+when absent, the whole <profile>_std_m: the conservative reading), and correlated_tau_s.
 """
 
 from __future__ import annotations
@@ -49,7 +51,11 @@ def geometry_from_config(config: CarConfig) -> Geometry:
 
 def settings_from_config(config: CarConfig) -> EstimatorSettings:
     n = config.get
+    profile = n("noise.gnss.profile", str, "rtk")
+    gnss_total = n(f"noise.gnss.{profile}_std_m", float, EstimatorSettings.gnss_bias_std_m)
     noise: dict[str, Any] = {
+        "gnss_bias_std_m": n(f"noise.gnss.{profile}_correlated_std_m", float, gnss_total),
+        "gnss_bias_tau_s": n("noise.gnss.correlated_tau_s", float, EstimatorSettings.gnss_bias_tau_s),
         "accel_density": n("noise.imu.accel_density_mg_rthz", float, 0.14) * 1e-3 * G,
         "gyro_sigma": math.radians(n("noise.imu.gyro_density_dps_rthz", float, 0.0035)) * math.sqrt(IMU_RATE_HZ),
         "q_bg": math.radians(n("noise.imu.gyro_bias_walk_dps_rthz", float, 0.0005)) ** 2,
@@ -68,6 +74,8 @@ def settings_from_config(config: CarConfig) -> EstimatorSettings:
     s = EstimatorSettings(**values)
     if s.output_delay_s >= s.history_s:
         raise ConfigError(f"{SECTION}.output_delay_s", "must be shorter than history_s")
+    if s.gnss_bias and not (s.gnss_bias_std_m > 0.0 and s.gnss_bias_tau_s > 0.0):
+        raise ConfigError(f"{SECTION}.gnss_bias_std_m", "the GNSS bias needs a positive sigma and tau")
     return s
 
 

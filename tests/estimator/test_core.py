@@ -270,3 +270,32 @@ def test_service_builds_from_car_config() -> None:
         settings_from_config(carconfig.load(overrides={"services.estimator.output_rate_hz": "fast"}))
     over = settings_from_config(carconfig.load(overrides={"services.estimator.timeouts_s": {"imu": 0.1}}))
     assert over.timeouts_s["imu"] == 0.1 and over.timeouts_s["gnss1"] == 0.5
+
+
+def test_gnss_bias_settings_from_noise_gnss() -> None:
+    """The bias state's sigma and tau follow [noise.gnss] (the active profile), overridable per service."""
+    s = settings_from_config(carconfig.load())
+    assert s.gnss_bias and s.gnss_bias_std_m == 0.015 and s.gnss_bias_tau_s == 60.0
+    cfg = s.fusion_config()
+    assert cfg.gnss_bias and cfg.noise.gnss_bias_sigma == 0.015 and cfg.noise.gnss_bias_tau_s == 60.0
+    sbas = settings_from_config(carconfig.load(overrides={"noise.gnss.profile": "sbas",
+                                                          "noise.gnss.correlated_tau_s": 30.0}))
+    assert sbas.gnss_bias_std_m == 0.8 and sbas.gnss_bias_tau_s == 30.0
+    own = settings_from_config(carconfig.load(overrides={"services.estimator.gnss_bias_std_m": 0.05}))
+    assert own.gnss_bias_std_m == 0.05
+    with pytest.raises(ConfigError, match="gnss_bias"):
+        settings_from_config(carconfig.load(overrides={"services.estimator.gnss_bias_tau_s": 0.0}))
+
+
+def test_gnss_r_is_what_the_bias_leaves_of_the_reported_std(short) -> None:
+    """pos_std 1.92 cm as the simulator reports it (1.2 cm white + 1.5 cm common) -> R of 1.2 cm per axis."""
+    spec, _, records, _, _ = short
+    events: list = []
+    core = EstimatorCore(settings_for(spec, gnss_bias=True, gnss_bias_std_m=0.015), GEOMETRY, events)
+    fix = next(r for r in records if r.key == keys.GNSS_FIX.key(antenna=1))
+    m = decode(fix.key, fix.payload)
+    m.pos_std = np.array([math.hypot(0.012, 0.015)] * 2 + [0.05])
+    core.handle(fix.key, m)
+    core.close()
+    ((_, _, _, r, _),) = [e for e in events if e[0] == "gnss"]
+    np.testing.assert_allclose(r, [0.012**2, 0.012**2], rtol=1e-9)

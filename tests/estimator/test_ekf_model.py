@@ -12,7 +12,9 @@ from services.estimator.ekf_model import (
     TH,
     InitialSigmas,
     ModelError,
+    ProcessNoise,
     SensorMount,
+    StateLayout,
     discrete_step,
     f_continuous,
     jacobian_continuous,
@@ -21,6 +23,7 @@ from services.estimator.ekf_model import (
 )
 
 RNG = np.random.default_rng(7)
+DIMS = [6, 7, 8, 9]  # base, + gyro bias, + GNSS bias, both
 MOUNTS = {
     "gnss": SensorMount("ant", (-0.5, 0.45)),
     "heading": SensorMount("hdg", angle=0.3),
@@ -59,7 +62,7 @@ def test_wrap_angle_range() -> None:
     assert wrap_angle(-7.0) == pytest.approx(-7.0 + 2 * math.pi)
 
 
-@pytest.mark.parametrize("dim", [6, 7])
+@pytest.mark.parametrize("dim", DIMS)
 def test_continuous_jacobian(dim: int) -> None:
     acc = (0.7, -1.3)
     for x in random_states(dim):
@@ -67,12 +70,12 @@ def test_continuous_jacobian(dim: int) -> None:
         np.testing.assert_allclose(jacobian_continuous(x), num, atol=1e-7)
 
 
-@pytest.mark.parametrize("dim", [6, 7])
+@pytest.mark.parametrize("dim", DIMS)
 def test_discrete_jacobian_is_exact(dim: int) -> None:
-    acc, dt = (0.7, -1.3), 0.02
+    acc, dt, decay = (0.7, -1.3), 0.02, 0.9997
     for x in random_states(dim):
-        _, f = discrete_step(x, acc, dt)
-        num = numeric_jacobian(lambda s: discrete_step(s, acc, dt)[0], x, angular_rows=(TH,))
+        _, f = discrete_step(x, acc, dt, gnss_decay=decay)
+        num = numeric_jacobian(lambda s: discrete_step(s, acc, dt, gnss_decay=decay)[0], x, angular_rows=(TH,))
         np.testing.assert_allclose(f, num, atol=1e-7)
 
 
@@ -87,7 +90,7 @@ def test_discrete_step_matches_continuous_for_small_dt() -> None:
 
 
 @pytest.mark.parametrize("kind", sorted(MEASUREMENTS))
-@pytest.mark.parametrize("dim", [6, 7])
+@pytest.mark.parametrize("dim", DIMS)
 def test_measurement_jacobians(kind: str, dim: int) -> None:
     mount = MOUNTS[kind]
     for x in random_states(dim):
@@ -110,6 +113,41 @@ def test_measurement_values() -> None:
     xb = np.append(x, 0.01)
     z, _ = measure("yaw_rate", xb, SensorMount("imu"))
     assert z[0] == pytest.approx(0.41)
+
+
+def test_layouts() -> None:
+    assert [(lay.dim, lay.bg, lay.gb) for lay in map(StateLayout.of_dim, DIMS)] == [
+        (6, -1, -1), (7, 6, -1), (8, -1, 6), (9, 6, 7)]
+    with pytest.raises(ModelError):
+        StateLayout.of_dim(10)
+
+
+def test_gnss_bias_is_added_and_decays() -> None:
+    x = np.array([10.0, -5.0, math.pi / 2, 8.0, 0.5, 0.4, 0.01, 0.3, -0.2])  # gyro bias, then GNSS bias
+    z, _ = measure("gnss", x, SensorMount("a", (-0.5, 0.5)))
+    np.testing.assert_allclose(z, [10.0 - 0.5 + 0.3, -5.0 - 0.5 - 0.2])
+    z, _ = measure("yaw_rate", x, SensorMount("imu"))
+    assert z[0] == pytest.approx(0.41)  # the gyro bias, not the GNSS bias
+    noise = ProcessNoise(gnss_bias_sigma=0.02, gnss_bias_tau_s=30.0)
+    a = noise.gnss_decay(3.0)
+    assert a == pytest.approx(math.exp(-0.1))
+    xn, f = discrete_step(x, (0.0, 0.0), 3.0, gnss_decay=a)
+    np.testing.assert_allclose(xn[7:], x[7:] * a)
+    assert f[7, 7] == f[8, 8] == a and np.count_nonzero(f[7:, :7]) == 0
+
+
+@pytest.mark.parametrize("dt", [0.00125, 0.1, 30.0])
+def test_gnss_bias_keeps_its_stationary_sigma(dt: float) -> None:
+    """A prediction of P = sigma^2 over any step leaves the GNSS bias's variance at sigma^2."""
+    noise = ProcessNoise(gnss_bias_sigma=0.015, gnss_bias_tau_s=60.0)
+    dim = 8
+    half = noise.half_q(dim, dt)
+    a = noise.gnss_decay(dt)
+    p = a * a * (0.015**2 + half[6]) + half[6]
+    assert p == pytest.approx(0.015**2, rel=1e-12)
+    assert noise.diagonal(dim)[6] == pytest.approx(2 * 0.015**2 / 60.0)
+    cov = InitialSigmas().covariance(9, gnss_bias=0.015)
+    np.testing.assert_allclose(np.diag(cov)[7:], [0.015**2] * 2)
 
 
 def test_bad_model_input() -> None:
