@@ -13,6 +13,7 @@ BENCHES = {
     "slam": "services.bench.slam",
     "estimator": "services.bench.estimator",
     "sim": "services.bench.sim",
+    "recorder": "services.bench.recorder",
     "lidar_sim": "services.bench.lidar_sim",
 }
 
