@@ -56,10 +56,12 @@ TIMEOUT_FLAGS = {
     "correvit": StateFlags.CORREVIT_TIMEOUT,
     "wheels": StateFlags.WHEELS_TIMEOUT,
 }
+STATE_KEY = keys.STATE.key()
 UNINIT_COV = 1e6  # variance published before initialisation
 # plain ints: IntFlag arithmetic costs an enum construction per operation, per output tick
-DEAD_RECKONING, GNSS_OUTLIER, WHEEL_SLIP = (int(f) for f in (StateFlags.DEAD_RECKONING, StateFlags.GNSS_OUTLIER,
-                                                             StateFlags.WHEEL_SLIP))
+DEAD_RECKONING, GNSS_OUTLIER, WHEEL_SLIP, NOT_INITIALISED = (
+    int(f) for f in (StateFlags.DEAD_RECKONING, StateFlags.GNSS_OUTLIER, StateFlags.WHEEL_SLIP,
+                     StateFlags.NOT_INITIALISED))
 
 
 @dataclass(frozen=True)
@@ -131,22 +133,14 @@ class EstimatorSettings:
 
 
 class _RecentStamps:
-    """Stamps seen per input within the history window: duplicate detection in any arrival order."""
+    """Stamps seen per input within the history window: duplicate detection in any arrival order.
+    EstimatorCore._arrive keeps both (inline, per message): add to both, forget from the left of `order`."""
+
+    __slots__ = ("order", "stamps")
 
     def __init__(self) -> None:
-        self._set: set[int] = set()
-        self._q: deque[int] = deque()
-
-    def add(self, stamp: int, oldest: int) -> bool:
-        """False when stamp was seen already."""
-        if stamp in self._set:
-            return False
-        q, s = self._q, self._set
-        while q and q[0] < oldest:
-            s.discard(q.popleft())
-        q.append(stamp)
-        s.add(stamp)
-        return True
+        self.stamps: set[int] = set()
+        self.order: deque[int] = deque()
 
 
 class EstimatorCore(ServiceCore):
@@ -175,6 +169,7 @@ class EstimatorCore(ServiceCore):
         self._gnss_mounts = tuple(SensorMount(f"gnss{i + 1}", p) for i, p in enumerate(g.gnss))
         self._heading_mount = SensorMount("heading", angle=g.heading_angle)
         self._correvit_mount = SensorMount("correvit", g.correvit, g.correvit_angle)
+        self._imu_mount = SensorMount(self.settings.fusion_config().imu_name)
         self._cv_c, self._cv_s = math.cos(g.correvit_angle), math.sin(g.correvit_angle)
         wheel_sigma2 = st.wheel_std_radps**2 + (st.wheel_model_std_mps / g.wheel_radius) ** 2
         self._wheel_r = np.array([[wheel_sigma2]])
@@ -221,8 +216,8 @@ class EstimatorCore(ServiceCore):
 
     def _on_imu(self, key: str, m: Message) -> Sequence[Output]:
         assert isinstance(m, Imu)
-        a, w = m.accel, m.gyro
-        v = (float(a[0]), float(a[1]), float(w[2]))
+        ax, ay = m.accel.tolist()[:2]
+        v = (ax, ay, m.gyro.tolist()[2])
         return self._arrive("imu", m.header.stamp, v, v)
 
     def _on_gnss(self, key: str, m: Message) -> Sequence[Output]:
@@ -285,9 +280,16 @@ class EstimatorCore(ServiceCore):
                 return self._time_reject(name, "future", stamp)
             if stamp < newest - self._history:
                 return self._time_reject(name, "late", stamp)
-        if not self._seen[name].add(stamp, (newest or stamp) - self._history):
+        seen = self._seen[name]
+        stamps = seen.stamps
+        if stamp in stamps:
             self.reject(f"{name}.duplicate", f"stamp {stamp}")
             return ()
+        order, oldest = seen.order, (newest or stamp) - self._history
+        while order and order[0] < oldest:
+            stamps.discard(order.popleft())
+        order.append(stamp)
+        stamps.add(stamp)
         self._reject_run = 0
         heap = self._heap
         self._n_pushed += 1
@@ -304,12 +306,17 @@ class EstimatorCore(ServiceCore):
         if horizon is not None and limit <= horizon:
             return ()
         out: list[Output] = []
+        release, publish = self._release, self._publish_until
         while heap and heap[0][0] < limit:
             it = heapq.heappop(heap)
-            self._publish_until(it[0], out)
-            self._release(it)
+            nt = self._next_tick  # publish() is called only when a tick is due (most messages publish none)
+            if nt is not None and nt < it[0]:
+                publish(it[0], out)
+            release(it)
         self._horizon = limit
-        self._publish_until(limit, out)
+        nt = self._next_tick
+        if nt is not None and nt < limit:
+            publish(limit, out)
         return out
 
     def _time_reject(self, name: str, reason: str, stamp: int) -> Sequence[Output]:
@@ -326,27 +333,27 @@ class EstimatorCore(ServiceCore):
 
     def _release(self, item: tuple) -> None:
         stamp, _, _, name, v = item
-        self._last_in[name] = max(stamp, self._last_in.get(name, stamp))
+        last_in = self._last_in
+        if stamp > last_in.get(name, stamp - 1):
+            last_in[name] = stamp
         if self._next_tick is None:  # the first tick: the first multiple of the period at or after this
             self._next_tick = -(-stamp // self._period) * self._period
-        st = self.settings
-        f = self.fusion
-        log = self.event_log
-        if name == "imu":
+        if name == "imu":  # validated by _arrive: straight into the history
             self._gyro_z = v[2]
-            ok = f.add_imu(stamp, v[:2], v[2])
-            if log is not None:
-                log.append(("imu", stamp, v[:2], v[2]))
-            self._count_fusion(name, ok)
+            if not self.fusion.add_validated("imu", stamp, v, None, self._imu_mount):
+                self.reject(f"imu.{self.fusion.last_rejection}")
+            elif self.event_log is not None:
+                self.event_log.append(("imu", stamp, v[:2], v[2]))
             return
         if name == "gnss1" or name == "gnss2":
             mount = self._gnss_mounts[0 if name == "gnss1" else 1]
-            floor2, k, b2 = self._gnss_floor2, st.gnss_std_inflation, self._gnss_bias_var
+            floor2, k, b2 = self._gnss_floor2, self.settings.gnss_std_inflation, self._gnss_bias_var
             sn, se = k * v[2], k * v[3]
-            self._add(name, "gnss", stamp, v[:2], (max(floor2, se * se - b2), max(floor2, sn * sn - b2)), mount)
+            rd = (max(floor2, se * se - b2), max(floor2, sn * sn - b2))
+            self._add(name, "gnss", stamp, v[:2], np.array([[rd[0], 0.0], [0.0, rd[1]]]), mount, rd)
         elif name == "heading":
-            s = max(st.heading_std_floor_rad, v[1])
-            self._add(name, "heading", stamp, v[:1], s * s, self._heading_mount)
+            s = max(self.settings.heading_std_floor_rad, v[1])
+            self._add(name, "heading", stamp, v[:1], np.array([[s * s]]), self._heading_mount, s * s)
         elif name == "correvit":
             self._add(name, "correvit", stamp, v, self._correvit_r(v), self._correvit_mount)
             self._remember_correvit(stamp, v)
@@ -355,16 +362,22 @@ class EstimatorCore(ServiceCore):
         elif name == "wheels":
             self._wheels(stamp, v)
 
-    def _add(self, name: str, kind: str, stamp: int, z: tuple, r: object, mount: SensorMount) -> None:
-        ok = self.fusion.add_measurement(kind, stamp, z, r, mount)
-        if ok and self.event_log is not None:
-            self.event_log.append((kind, stamp, z, r, mount))
-        self._count_fusion(name, ok)
-
-    def _count_fusion(self, name: str, ok: bool) -> None:
+    def _add(self, name: str, kind: str, stamp: int, z: tuple, r: np.ndarray, mount: SensorMount,
+             logged: object = None) -> None:
+        """z is finite (_arrive); an R without a finite, positive diagonal (a config floor of 0, an infinite
+        receiver std) takes FusionCore's validating path, which rejects it as before. `logged`: R as the
+        event log gives it (variances, a variance) when not r itself."""
+        f = self.fusion
+        if r.shape[0] == 1:
+            good = 0.0 < r[0, 0] < math.inf
+        else:
+            r00, r11 = r[0, 0], r[1, 1]
+            good = 0.0 < r00 < math.inf and 0.0 < r11 < math.inf and math.isfinite(r[0, 1])
+        ok = f.add_validated(kind, stamp, z, r, mount) if good else f.add_measurement(kind, stamp, z, r, mount)
         if not ok:
-            reason = self.fusion.last_rejection or "rejected"
-            self.reject(f"{name}.{reason}")
+            self.reject(f"{name}.{f.last_rejection or 'rejected'}")
+        elif self.event_log is not None:
+            self.event_log.append((kind, stamp, z, r if logged is None else logged, mount))
 
     def _correvit_r(self, v: tuple) -> np.ndarray:
         """Speed error along the velocity, angle error across it, plus an isotropic floor (sensor frame)."""
@@ -434,14 +447,14 @@ class EstimatorCore(ServiceCore):
             nt += skip * p
             self.counts["ticks_skipped"] += skip
         while nt < limit:
-            out.append((keys.STATE.key(), self.state_message(nt)))
+            out.append((STATE_KEY, self.state_message(nt)))
             nt += p
         self._next_tick = nt
 
     def flags_at(self, tick: int) -> int:
         f = self.fusion
         if not f.initialised:
-            return int(StateFlags.NOT_INITIALISED) | self._timeout_flags(tick)
+            return NOT_INITIALISED | self._timeout_flags(tick)
         flags = self._timeout_flags(tick)
         fused = f.last_fused()
         newest_fix = max(fused.get("gnss1", -1), fused.get("gnss2", -1))
@@ -467,7 +480,7 @@ class EstimatorCore(ServiceCore):
 
     def state_message(self, tick: int) -> VehicleState:
         flags = self.flags_at(tick)
-        if flags & StateFlags.NOT_INITIALISED:
+        if flags & NOT_INITIALISED:
             newest = self._last_in.get("imu", tick)
             return VehicleState(header=Header(stamp=tick), x=np.zeros(6), cov=np.eye(6) * UNINIT_COV,
                                 flags=flags, newest_age_ns=tick - newest, accel=np.zeros(2))

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from scipy.stats import chi2
@@ -55,8 +56,7 @@ class GatingConfig:
         return self.per_kind_readmit.get(kind, self.readmit_after)
 
 
-@dataclass(frozen=True)
-class UpdateResult:
+class UpdateResult(NamedTuple):  # a NamedTuple: built once per update, several times cheaper than a dataclass
     accepted: bool
     nis: float
     readmitted: bool = False

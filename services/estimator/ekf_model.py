@@ -282,8 +282,9 @@ def _point_velocity(x: np.ndarray, m: SensorMount) -> tuple[float, float, float,
     """
     c, s = math.cos(m.angle), math.sin(m.angle)
     sx, sy = m.p
-    r = x[YR]
-    ux, uy = x[VX] - r * sy, x[VY] + r * sx
+    xl = x.tolist()  # plain floats: numpy scalar arithmetic is several times slower
+    vx, vy, r = xl[VX], xl[VY], xl[YR]
+    ux, uy = vx - r * sy, vy + r * sx
     return c * ux + s * uy, -s * ux + c * uy, -c * sy + s * sx, s * sy + c * sx, c, s
 
 

@@ -102,6 +102,7 @@ class FusionCore:
         self._ekf = Ekf(cfg.noise, cfg.gating, cfg.gyro_bias, cfg.max_predict_dt_s, cfg.gnss_bias)
         self._window_ns = int(cfg.window_s * NS)
         self._future_ns = int(cfg.max_future_s * NS)
+        self._prune_ns = 2 * self._window_ns  # the history is pruned (to one window) past two windows
         self._init_age_ns = int(cfg.init_heading_max_age_s * NS)
         self._gyro_var = cfg.gyro_sigma**2
         self._imu_mount = SensorMount(cfg.imu_name)
@@ -132,10 +133,10 @@ class FusionCore:
         """IMU sample (specific force body x/y in m/s^2, gyro z in rad/s). True when admitted."""
         try:
             ax, ay = accel_xy
-            z = np.array([float(ax), float(ay), float(gyro_z)])
+            z = (float(ax), float(ay), float(gyro_z))
         except (TypeError, ValueError) as e:
             raise FusionError(f"IMU sample needs 2 accel values and a gyro value: {accel_xy!r}, {gyro_z!r}") from e
-        return self._admit(IMU, _stamp(stamp_ns), z, None, self._imu_mount)
+        return self._admit(IMU, _stamp(stamp_ns), z, z, None, self._imu_mount)
 
     def add_measurement(
         self,
@@ -160,10 +161,17 @@ class FusionCore:
         if not (all(map(math.isfinite, rl)) and all(v > 0.0 for v in rl[:: dim + 1])):
             self._reject(kind, "invalid")
             return False
-        return self._admit(kind, stamp, zv, r, mount)
+        return self._admit(kind, stamp, tuple(zv.tolist()), zv, r, mount)
 
-    def _admit(self, kind: str, stamp: int, z: np.ndarray, r: Any, mount: SensorMount) -> bool:
-        zl = z.tolist()
+    def add_validated(self, kind: str, stamp: int, z: tuple, r: np.ndarray | None, mount: SensorMount) -> bool:
+        """The admission path of a caller that has validated already (EstimatorCore): stamp an int, z a tuple
+        of finite floats of the kind's size ((ax, ay, gyro_z) for IMU), r a finite m x m covariance with a
+        positive diagonal (None for IMU), and no event given twice (it is not looked for here, so do not mix
+        with add_imu / add_measurement on one core). Only the window checks remain. True when admitted."""
+        zv = z if kind == IMU else np.array(z)
+        return self._insert(kind, stamp, (stamp, KIND_RANK[kind], mount.name, *z, mount.angle), zv, r, mount)
+
+    def _admit(self, kind: str, stamp: int, zl: tuple, z: Any, r: Any, mount: SensorMount) -> bool:
         if not all(map(math.isfinite, zl)):
             self._reject(kind, "invalid")
             return False
@@ -171,6 +179,13 @@ class FusionCore:
         if key in self._keyset:
             self._reject(kind, "duplicates")
             return False
+        if not self._insert(kind, stamp, key, z, r, mount):
+            return False
+        self._keyset.add(key)
+        return True
+
+    def _insert(self, kind: str, stamp: int, key: tuple, z: Any, r: Any, mount: SensorMount) -> bool:
+        """Window checks, then the event goes into the history at its place in the total order."""
         newest = self._newest
         if newest is not None:
             if stamp < newest - self._window_ns:
@@ -181,20 +196,22 @@ class FusionCore:
                 return False
         self.last_rejection = None
         ev = _Event(key, kind, stamp, z, r, mount)
-        self._keyset.add(key)
-        if not self._keys or key > self._keys[-1]:
-            self._keys.append(key)
+        keys = self._keys
+        if not keys or key > keys[-1]:
+            keys.append(key)
             self._events.append(ev)
         else:
-            i = bisect_right(self._keys, key)
-            self._keys.insert(i, key)
+            i = bisect_right(keys, key)
+            keys.insert(i, key)
             self._events.insert(i, ev)
             del self._snaps[i:]  # everything from i on is replayed
         if newest is None or stamp > newest:
             self._newest = newest = stamp
-        if mount.name not in self._last_stamp or stamp > self._last_stamp[mount.name]:
-            self._last_stamp[mount.name] = stamp
-        if self._keys[0][0] < newest - 2 * self._window_ns:
+        last = self._last_stamp
+        name = mount.name
+        if name not in last or stamp > last[name]:
+            last[name] = stamp
+        if keys[0][0] < newest - self._prune_ns:
             self._prune()
         return True
 
@@ -209,14 +226,18 @@ class FusionCore:
             return
         self._restore(snaps[i - 1] if i > 0 else self._base)
         last_outcome, last_fused = self._last_outcome, self._last_fused
+        process, ekf, counts = self._process, self._ekf, self._counts
         for ev in events[i:]:
-            outcome = self._process(ev)
+            outcome = process(ev)
             if outcome != ev.outcome:
+                c = counts.get(ev.kind) or self._kind_counts(ev.kind)
                 if ev.outcome is not None:
-                    self._count(ev.kind, ev.outcome, -1)
-                self._count(ev.kind, outcome)
+                    c[ev.outcome] -= 1
+                c[outcome] += 1
                 ev.outcome = outcome
-            snaps.append(self._snapshot())
+            # as _snapshot(), inline: one per event
+            snaps.append((self._t, ekf.x, ekf.P, ekf.rejections, self._accel, self._init, self._pre_heading,
+                          self._last_gyro))
             if ev.kind == IMU:
                 continue
             name = ev.mount.name
@@ -233,7 +254,7 @@ class FusionCore:
         ekf = self._ekf
         rec = self._recorder
         dt = (ev.stamp - self._t) / NS
-        ekf.predict(dt, self._accel, record_f=rec is not None)
+        ekf.predict(dt, self._accel, rec is not None)
         self._t = ev.stamp
         if rec is not None:
             x_pred, p_pred = ekf.x, ekf.P
@@ -398,13 +419,13 @@ class FusionCore:
 
     def _reject(self, kind: str, what: str) -> None:
         self.last_rejection = what
-        self._count(kind, what)
+        self._kind_counts(kind)[what] += 1
 
-    def _count(self, kind: str, what: str, n: int = 1) -> None:
+    def _kind_counts(self, kind: str) -> dict[str, int]:
         c = self._counts.get(kind)
         if c is None:
             c = self._counts[kind] = dict.fromkeys(OUTCOMES + REJECTIONS, 0)
-        c[what] += n
+        return c
 
 
 def _outcome(res: UpdateResult) -> str:
@@ -414,6 +435,8 @@ def _outcome(res: UpdateResult) -> str:
 
 
 def _stamp(stamp_ns: Any) -> int:
+    if type(stamp_ns) is int:
+        return stamp_ns
     if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, int | np.integer):
         raise FusionError(f"stamps are integer nanoseconds, got {type(stamp_ns).__name__}")
     return int(stamp_ns)

@@ -274,10 +274,13 @@ def test_service_builds_from_car_config() -> None:
 
 def test_gnss_bias_settings_from_noise_gnss() -> None:
     """The bias state's sigma and tau follow [noise.gnss] (the active profile), overridable per service."""
-    s = settings_from_config(carconfig.load())
-    assert s.gnss_bias and s.gnss_bias_std_m == 0.015 and s.gnss_bias_tau_s == 60.0
+    conf = carconfig.load()
+    g = conf.data["noise"]["gnss"]
+    sigma, tau = g[f"{g['profile']}_correlated_std_m"], g["correlated_tau_s"]  # as deploy/car.toml has them
+    s = settings_from_config(conf)
+    assert s.gnss_bias and s.gnss_bias_std_m == sigma and s.gnss_bias_tau_s == tau
     cfg = s.fusion_config()
-    assert cfg.gnss_bias and cfg.noise.gnss_bias_sigma == 0.015 and cfg.noise.gnss_bias_tau_s == 60.0
+    assert cfg.gnss_bias and cfg.noise.gnss_bias_sigma == sigma and cfg.noise.gnss_bias_tau_s == tau
     sbas = settings_from_config(carconfig.load(overrides={"noise.gnss.profile": "sbas",
                                                           "noise.gnss.correlated_tau_s": 30.0}))
     assert sbas.gnss_bias_std_m == 0.8 and sbas.gnss_bias_tau_s == 30.0
@@ -299,3 +302,20 @@ def test_gnss_r_is_what_the_bias_leaves_of_the_reported_std(short) -> None:
     core.close()
     ((_, _, _, r, _),) = [e for e in events if e[0] == "gnss"]
     np.testing.assert_allclose(r, [0.012**2, 0.012**2], rtol=1e-9)
+
+
+def test_invalid_gnss_std_takes_the_validating_path(short) -> None:
+    """A reported std whose square overflows gives an R FusionCore rejects ("invalid"), counted; the rest
+    is unchanged."""
+    spec, _, records, _, states = short
+    g1 = _msg_at(records, keys.GNSS_FIX.key(antenna=1), 4.0)
+    bad = _changed(g1, g1.stamp + 1, pos_std=np.array([1e200, 0.02, 0.05]))
+    arrival = [x for r in records for x in ((r, bad) if r is g1 else (r,))]
+    core = EstimatorCore(settings_for(spec), GEOMETRY)
+    out = [m for r in arrival for _, m in core.handle(r.key, decode(r.key, r.payload))]
+    out.extend(m for _, m in core.close())
+    assert core.counts["rejected.gnss1.invalid"] == 1 and core.counts["rejected"] == 1
+    assert core.fusion.counters()["gnss"]["invalid"] == 1
+    assert len(out) == len(states)
+    for a, b in zip(states, out, strict=True):
+        np.testing.assert_array_equal(a.x, b.x)
