@@ -59,9 +59,11 @@ def test_sim_stack_publishes_everything_through_the_acl(car_router, login, monke
             return wanted <= received()
 
         wait_for(up, timeout=40.0, what="every service's health and signature output at the laptop", poll=0.2)
-        wait_for(lambda: published() <= received(), timeout=5.0,
-                 what=f"published keys at the laptop; missing {sorted(published() - received())}")
-        assert len(published()) >= 15
+        # the typed streams start once each service is ready (the gateway after its clock sync, the estimator
+        # after its first fix): wait until at least 15 keys are published, and all of them seen by the laptop
+        wait_for(lambda: len(published()) >= 15 and published() <= received(), timeout=40.0, poll=0.2,
+                 what=f"15 published keys, all at the laptop; have {sorted(published())}, "
+                      f"missing {sorted(published() - received())}")
 
         monkeypatch.setenv("FSD_ZENOH_USER", "recorder")
         monkeypatch.setenv("FSD_ZENOH_PASSWORD", passwords["recorder"])
