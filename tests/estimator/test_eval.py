@@ -11,10 +11,10 @@ import pytest
 from schemas import decode, encode, keys
 from schemas.messages import EnuReference
 from services.common.geodesy import EnuFrame
-from services.estimator.cli import register
 from services.estimator.core import EstimatorCore
 from services.estimator.eval import EvalError, evaluate, format_table, public
 from services.estimator.eval_plots import write_plots
+from services.pipeline.cli import register
 from services.recorder.mcap_io import McapSink, Record, read_records
 from services.runtime import harness
 
