@@ -138,18 +138,15 @@ def _with_router(fn):
     """Start a private router on a free loopback port for the benchmark."""
     import subprocess
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    from services.runtime.loopback import free_port, port_open
+
+    port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     proc = subprocess.Popen([sys.executable, "-m", "services.runtime.router", "--listen", ep],
                             stdout=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 20
-        while time.monotonic() < deadline:
-            with socket.socket() as c:
-                if c.connect_ex(("127.0.0.1", port)) == 0:
-                    break
+        while time.monotonic() < deadline and not port_open(port):
             time.sleep(0.05)
         return fn(ep)
     finally:

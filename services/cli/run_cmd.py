@@ -17,18 +17,13 @@ from pathlib import Path
 
 from services import registry
 from services.recorder import mcap_io
+from services.runtime.loopback import free_port
 from services.sim.cli import add_scenario_args
 
 PY = sys.executable
 # Services started by `fsd run` besides the simulator, in start order (those that exist).
 PIPELINE = ("gateway", "ins", "lidar", "estimator", "slam")
 LINGER_S = 1.5  # after the car stops: let the last messages flow through the pipeline into the recording
-
-
-def _free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _progress(sup) -> str | None:
@@ -49,13 +44,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     run_dir = Path(args.out_dir) / time.strftime("%Y%m%d-%H%M%S")
     run_dir.mkdir(parents=True, exist_ok=True)
     mcap_path = run_dir / "run.mcap"
-    endpoint = args.connect or f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = args.connect or f"tcp/127.0.0.1:{free_port()}"
     overrides = {
-        "interfaces.canhub.port": _free_port(),
+        "interfaces.canhub.port": free_port(),
         "interfaces.vn300.kind": "serial",
         "interfaces.vn300.port": str((run_dir / "vn300.pty").resolve()),
-        "interfaces.ouster.lidar_port": _free_port(socket.SOCK_DGRAM),
-        "interfaces.ouster.imu_port": _free_port(socket.SOCK_DGRAM),
+        "interfaces.ouster.lidar_port": free_port(socket.SOCK_DGRAM),
+        "interfaces.ouster.imu_port": free_port(socket.SOCK_DGRAM),
         "sim.track": args.track,
         "sim.laps": args.laps or 0,
         "sim.seed": args.seed,

@@ -11,7 +11,6 @@ import contextlib
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -25,12 +24,13 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from services.common.timebase import gps_to_unix_ns
+from services.runtime.loopback import HOST, free_port, port_open
 from services.viewer import ViewerError
 from services.viewer.scene import LogCall
 
 TIMELINE = "stamp"
 APP_ID = "fsd"
-LOOPBACK = "127.0.0.1"
+LOOPBACK = HOST
 
 
 def rerun_executable() -> str:
@@ -71,21 +71,13 @@ def blueprint() -> rrb.Blueprint:
     )
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind((LOOPBACK, 0))
-        return s.getsockname()[1]
-
-
 def _wait_port(port: int, proc: subprocess.Popen, timeout: float) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise ViewerError(f"rerun exited with {proc.returncode} before listening on {LOOPBACK}:{port}")
-        with socket.socket() as s:
-            s.settimeout(0.2)
-            if s.connect_ex((LOOPBACK, port)) == 0:
-                return
+        if port_open(port):
+            return
         time.sleep(0.05)
     raise ViewerError(f"rerun did not listen on {LOOPBACK}:{port} within {timeout} s")
 
