@@ -83,7 +83,8 @@ class SimEngine:
         self._next_pps = 0
         self._truth_seq = 0
         self.lidar_enabled = lidar
-        self.done = False
+        self._pose_t: list[int] = []  # recent truth poses, for the LiDAR's per-column poses
+        self._pose_v: list[tuple[float, float, float]] = []
         self._init_wires()
 
     # --- wires (device formats) -----------------------------------------------------------------------------
@@ -189,8 +190,7 @@ class SimEngine:
             self._next_pps = edge - self.epoch_ns + NS_PER_S
 
     def _can_due(self, t_ns: int) -> list[Emission]:
-        return [Emission(f.t_ns + CAN_LATENCY_NS, f"can:{f.bus}", (f.arbitration_id, f.data))
-                for f in self.can.due(self.epoch_ns + t_ns)]
+        return [_can_emission(f) for f in self.can.due(self.epoch_ns + t_ns)]
 
     def _edge_global(self, t_ns: int) -> int:
         """The next whole GPS second at or after epoch + t_ns."""
@@ -240,20 +240,15 @@ class SimEngine:
             if truth.done or truth.t_ns >= self.t_max_ns:
                 break
             truth = self.scenario.step()
-        for f in self.can.drain():
-            heapq.heappush(heap, (f.t_ns + CAN_LATENCY_NS, order, Emission(f.t_ns + CAN_LATENCY_NS, f"can:{f.bus}",
-                                                                           (f.arbitration_id, f.data))))
+        for e in map(_can_emission, self.can.drain()):
+            heapq.heappush(heap, (e.t_ns, order, e))
             order += 1
         while heap:
             yield heapq.heappop(heap)[2]
-        self.done = True
 
     # --- LiDAR (optional until its simulator lands) ---------------------------------------------------------
     def lidar_track(self, truth: TruthSample) -> None:
         """Keep the last ~0.4 s of poses: a sweep (<= 0.1 s) is cast from them once it is complete."""
-        if not hasattr(self, "_pose_t"):
-            self._pose_t: list[int] = []
-            self._pose_v: list[tuple[float, float, float]] = []
         self._pose_t.append(truth.t_ns)
         self._pose_v.append((truth.x, truth.y, truth.yaw))
         if len(self._pose_t) > 400:
@@ -278,6 +273,11 @@ class SimEngine:
         timestamps, so only latency differs)."""
         packets = self.lidar.sweep(self.epoch_ns + t0_ns, self._pose_at)
         return [Emission(self.epoch_ns + now_ns + i * 1000, "ouster_lidar", p) for i, p in enumerate(packets)]
+
+
+def _can_emission(f) -> Emission:
+    """A frame leaves the bus for the DCU's controller CAN_LATENCY_NS after it is on the bus."""
+    return Emission(f.t_ns + CAN_LATENCY_NS, f"can:{f.bus}", (f.arbitration_id, f.data))
 
 
 def to_records(engine: SimEngine) -> Iterator[Record]:
