@@ -3,7 +3,7 @@
 1. fusion: the FusionCore alone on the synthetic drive's events (IMU 800 Hz, Correvit 250 Hz, 2 GNSS
    antennas + heading 10 Hz, 4 wheels 100 Hz).
 2. core: the EstimatorCore on decoded messages of a recording (the synthetic drive as schema messages, or
-   --recording FILE), with STATE out at the configured rate; and the same through `harness.drive`
+   --recording FILE [FILE ...], merged), with STATE out at the configured rate; and the same through `harness.drive`
    (decode + encode included). Updates = EKF measurement updates (an IMU sample is one, its gyro yaw rate;
    a wheel message is four), each with its predict.
 3. latency (--latency): a router on loopback, the estimator in a Node shell, a player publishing the
@@ -17,6 +17,7 @@ The synthetic drive lives with the estimator tests (tests/estimator/), imported 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import subprocess
 import sys
@@ -76,6 +77,11 @@ def bench_core(records, make_core, repeat: int) -> dict:
 
     probe = make_core()
     inputs = [(r.key, decode(r.key, r.payload)) for r in harness.ordered_inputs(probe, records)]
+    # the decoded recording stays in memory all run: frozen, the collector does not traverse it on every
+    # full collection (a charge the live service, which holds no such list, does not pay; it freezes what it
+    # builds at start too, cli/service_cmds.py)
+    gc.collect()
+    gc.freeze()
     span = (inputs[-1][1].header.stamp - inputs[0][1].header.stamp) / 1e9 if inputs else 0.0
     holder: dict = {}
 
@@ -94,6 +100,7 @@ def bench_core(records, make_core, repeat: int) -> dict:
         holder["hout"] = sum(1 for _ in harness.drive(make_core(), records))
 
     dth = _best(run_harness, max(1, repeat - 1))
+    gc.unfreeze()
     return {
         "messages": len(inputs), "updates": updates, "states": holder["out"], "span_s": round(span, 2),
         "core_updates_per_s": round(updates / dt), "core_messages_per_s": round(len(inputs) / dt),
@@ -182,7 +189,10 @@ def bench_latency(records, settings, geometry, seconds: float) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="fsd bench estimator", description=__doc__.split("\n\n")[0])
     ap.add_argument("--duration", type=float, default=20.0, help="seconds of synthetic drive")
-    ap.add_argument("--recording", help="an MCAP recording instead of the synthetic drive (car config geometry)")
+    ap.add_argument("--recording", nargs="+", metavar="MCAP",
+                    help="recordings of the estimator's inputs instead of the synthetic drive, merged (e.g. the "
+                         "`fsd process gateway` and `fsd process ins` outputs of an `fsd sim` run; car config "
+                         "geometry)")
     ap.add_argument("--config", help="car config for --recording")
     ap.add_argument("--repeat", type=int, default=3, help="runs per figure (the best counts)")
     ap.add_argument("--latency", action="store_true", help="also measure live latency through a router")
@@ -201,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
 
         conf = carconfig.load(args.config)
         settings, geometry = settings_from_config(conf), geometry_from_config(conf)
-        records = list(read_records(args.recording))
+        records = sorted((r for path in args.recording for r in read_records(path)), key=lambda r: r.log_time)
     results["core"] = bench_core(records, lambda: EstimatorCore(settings, geometry), args.repeat)
     if args.latency:
         results["latency"] = bench_latency(records, settings, geometry, args.latency_seconds)

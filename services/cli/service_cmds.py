@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import sys
@@ -19,6 +20,10 @@ def cmd_service(args: argparse.Namespace) -> int:
     core, sources = registry.build(args.name, config)
     session = zsession.open_client(args.connect)
     node = Node(core, session, sources=sources, name=args.name, block=args.block)
+    # what exists now (modules, config, DBC tables, the core) lives as long as the process: frozen, the
+    # cyclic collector stops traversing it on every full collection (shorter pauses on the message path)
+    gc.collect()
+    gc.freeze()
     node.run_forever()
     session.close()
     return 0

@@ -93,7 +93,7 @@ class EstimatorSettings:
     # process
     accel_density: float = 0.14e-3 * 9.80665  # m/s^2/sqrt(Hz)
     gyro_sigma: float = math.radians(0.0035) * math.sqrt(800.0)  # rad/s per sample
-    q_v: float = 1e-3
+    q_v: float = 1e-4
     q_r: float = 0.5
     q_bg: float = 1e-10
     initial: InitialSigmas = field(default_factory=InitialSigmas)
@@ -111,6 +111,9 @@ class EstimatorSettings:
     correvit_std_floor_mps: float = 0.01
     wheel_std_radps: float = 0.05
     wheel_model_std_mps: float = 0.3  # longitudinal tyre slip of driven / braked / free-rolling wheels
+    # the slip's correlation time: white, 4 wheels at 100 Hz would average it away (an overconfident velocity
+    # and position); each sample counts as 1 / (1 + 2 tau / dt) of an independent one (R scaled up by that)
+    wheel_slip_tau_s: float = 0.25
     wheel_slip_abs_mps: float = 0.3  # a wheel off the Correvit by more than abs + rel * speed is slipping
     wheel_slip_rel: float = 0.03
     # health
@@ -171,8 +174,7 @@ class EstimatorCore(ServiceCore):
         self._correvit_mount = SensorMount("correvit", g.correvit, g.correvit_angle)
         self._imu_mount = SensorMount(self.settings.fusion_config().imu_name)
         self._cv_c, self._cv_s = math.cos(g.correvit_angle), math.sin(g.correvit_angle)
-        wheel_sigma2 = st.wheel_std_radps**2 + (st.wheel_model_std_mps / g.wheel_radius) ** 2
-        self._wheel_r = np.array([[wheel_sigma2]])
+        self._wheel_slip2 = (st.wheel_model_std_mps / g.wheel_radius) ** 2
         self._rear_mounts = {i: SensorMount(WHEEL_NAMES[i], g.wheels[i], 0.0, g.wheel_radius) for i in (2, 3)}
         self._front_mounts: dict[tuple[int, float], SensorMount] = {}
         self._dispatch: dict[str, object] = {}
@@ -198,6 +200,8 @@ class EstimatorCore(ServiceCore):
         self._gyro_z = 0.0
         self._correvit: tuple[int, float, float] | None = None  # stamp, body v at the IMU
         self._wheel_slip = False
+        self._wheel_period = 0.01  # s, a running mean of the wheel message interval (for the slip's R)
+        self._wheel_t: int | None = None
         self._reject_run = 0
         self.enu_ref: EnuReference | None = None
 
@@ -401,8 +405,19 @@ class EstimatorCore(ServiceCore):
         px, py = self.geometry.correvit
         self._correvit = (stamp, ux + r * py, uy - r * px)
 
+    def _wheel_variance(self, stamp: int) -> np.ndarray:
+        """R of one wheel sample: sensor noise + the tyre slip, inflated for its correlation over the
+        message interval (EstimatorSettings.wheel_slip_tau_s)."""
+        st, last = self.settings, self._wheel_t
+        if last is not None and 0 < stamp - last < NS:
+            self._wheel_period += 0.05 * ((stamp - last) / NS - self._wheel_period)
+        self._wheel_t = stamp
+        inflation = 1.0 + 2.0 * st.wheel_slip_tau_s / self._wheel_period
+        return np.array([[st.wheel_std_radps**2 + self._wheel_slip2 * inflation]])
+
     def _wheels(self, stamp: int, omega: tuple) -> None:
         st, g = self.settings, self.geometry
+        wheel_r = self._wheel_variance(stamp)
         ref = self._correvit
         fresh = ref is not None and stamp - ref[0] <= self._timeouts.get("correvit", NS)
         r = self._gyro_z
@@ -419,7 +434,7 @@ class EstimatorCore(ServiceCore):
                     slip = True
                     self.counts[f"wheel_slip.{WHEEL_NAMES[i]}"] += 1
                     continue
-            self._add("wheels", "wheel", stamp, (om,), self._wheel_r, self._wheel_mount(i, ang))
+            self._add("wheels", "wheel", stamp, (om,), wheel_r, self._wheel_mount(i, ang))
         self._wheel_slip = slip
 
     def _wheel_mount(self, i: int, angle: float) -> SensorMount:

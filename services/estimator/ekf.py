@@ -30,6 +30,7 @@ from services.estimator.ekf_model import (
     discrete_step,
     measure,
     wrap_angle,
+    yaw_rate_noise,
 )
 
 
@@ -89,7 +90,7 @@ class Ekf:
         self.rejections: dict[str, int] = {}
         self._eye = np.eye(self.dim)
         self._f = np.eye(self.dim)
-        self._half_q: dict[float, tuple[np.ndarray, float]] = {}
+        self._half_q: dict[tuple[float, float], tuple[np.ndarray, float, np.ndarray]] = {}
         self._gates = {k: self.gating.gate(k, m) for k, m in MEAS_DIM.items()}
         self._readmit = {k: self.gating.readmit(k) for k in MEAS_DIM}
         self.last_f: np.ndarray = self._eye.copy()
@@ -105,8 +106,11 @@ class Ekf:
 
     # ------------------------------------------------------------ predict
 
-    def predict(self, dt_s: float, accel_xy: tuple[float, float], record_f: bool = False) -> None:
-        """Propagate over dt_s (split into steps of at most max_dt_s) with accel held constant.
+    def predict(self, dt_s: float, accel_xy: tuple[float, float], record_f: bool = False,
+                yaw_noise_s: float = 0.0) -> None:
+        """Propagate over dt_s (split into steps of at most max_dt_s) with accel held constant, then add the
+        yaw-rate noise of a gyro interval of yaw_noise_s (ekf_model.yaw_rate_noise; the caller says when an
+        interval ends: FusionCore at each gyro sample).
 
         With record_f the transition of the whole interval is kept in `last_f` (for the RTS smoother).
         """
@@ -115,33 +119,42 @@ class Ekf:
         if dt_s == 0.0:
             if record_f:
                 self.last_f = self._eye.copy()
+            if yaw_noise_s > 0.0:
+                self.P = self.P + yaw_rate_noise(self.dim, yaw_noise_s, self.noise.q_r)
             return
         steps = 1 if dt_s <= self.max_dt_s else math.ceil(dt_s / self.max_dt_s - 1e-9)
         h = dt_s / steps
-        cached = self._half_q.get(h)
-        if cached is None:  # Qc dt/2 as a matrix and the bias decay, cached per step length (periods repeat)
-            if len(self._half_q) >= 512:
-                self._half_q.clear()
-            cached = self._half_q[h] = (np.diag(self.noise.half_q(self.dim, h)), self.noise.gnss_decay(h))
-        half, decay = cached
+        cached = self._half_q.get((h, yaw_noise_s))
+        if cached is None:  # cached per step and gyro interval (periods repeat)
+            cached = self._noise_terms(h, yaw_noise_s)
+        half, decay, tail = cached  # tail: half + the yaw-rate noise, added after the last step
         # never mutate self.x / self.P in place: callers may hold them (snapshots)
         x, p, f = self.x, self.P, self._f
         if steps == 1 and not record_f:
             x, f = discrete_step(x, accel_xy, h, f, decay)
             p = f @ (p + half) @ f.T
-            p += half
+            p += tail
             self.x, self.P = x, p
             return
         f_total = self._eye.copy() if record_f else None
-        for _ in range(steps):
+        for i in range(steps):
             x, f = discrete_step(x, accel_xy, h, f, decay)
             p = f @ (p + half) @ f.T
-            p += half
+            p += tail if i == steps - 1 else half
             if f_total is not None:
                 f_total = f @ f_total
         self.x, self.P = x, p
         if f_total is not None:
             self.last_f = f_total
+
+    def _noise_terms(self, h: float, yaw_noise_s: float) -> tuple[np.ndarray, float, np.ndarray]:
+        """(Qc h / 2 as a matrix, the GNSS bias decay over h, the same + the yaw-rate noise of the interval)."""
+        if len(self._half_q) >= 512:
+            self._half_q.clear()
+        half = np.diag(self.noise.half_q(self.dim, h))
+        tail = half + yaw_rate_noise(self.dim, yaw_noise_s, self.noise.q_r) if yaw_noise_s > 0.0 else half
+        terms = self._half_q[(h, yaw_noise_s)] = (half, self.noise.gnss_decay(h), tail)
+        return terms
 
     # ------------------------------------------------------------ update
 
@@ -164,15 +177,14 @@ class Ekf:
             return self._update_scalar(kind, float(y[0]), h[0], float(r[0, 0]), mount)
         p = self.P
         pht = p @ h.T
-        s_inv = _inv_small(h @ pht + r)
-        nis = float(y @ s_inv @ y)
+        s_inv, nis = _inv_nis(h @ pht + r, y)
         readmitted = self._gate(kind, mount, nis)
         if readmitted is None:
             return UpdateResult(False, nis)
         if readmitted:
             p = self._inflate(p, h, nis, kind)
             pht = p @ h.T
-            s_inv = _inv_small(h @ pht + r)
+            s_inv, _ = _inv_nis(h @ pht + r, y)
         k = pht @ s_inv
         x = self.x + k @ y
         # for the optimal gain the Joseph form equals P - K S K^T = P - K (P H^T)^T; symmetrised on commit
@@ -203,10 +215,10 @@ class Ekf:
             if bg >= 0:
                 h[bg] = 1.0
             return self._update_scalar("yaw_rate", y, h, r, mount, nis)
-        k = u * (1.0 / s)
-        w = u * (1.0 / math.sqrt(s))
+        sq = math.sqrt(s)
+        w = u * (1.0 / sq)  # K = w / sqrt(s): P - K S K^T = P - w w^T, exactly symmetric
         self.P = p - np.multiply.outer(w, w)
-        x = x + k * y
+        x = x + w * (y / sq)
         x[TH] = wrap_angle(x[TH])
         self.x = x
         return UpdateResult(True, nis)
@@ -231,11 +243,11 @@ class Ekf:
             p = self._inflate(p, h[None, :], nis, kind)
             u = p @ h
             s = float(u @ h) + r
-        k = u * (1.0 / s)
-        w = u * (1.0 / math.sqrt(s))
+        sq = math.sqrt(s)
+        w = u * (1.0 / sq)  # k = w / sqrt(s)
         p = p - np.multiply.outer(w, w)  # exactly symmetric when P is
-        x = self.x + k * y
-        if k[TH] != 0.0:
+        x = self.x + w * (y / sq)
+        if w[TH] != 0.0:
             x[TH] = wrap_angle(x[TH])
         self.x, self.P = x, p
         return UpdateResult(True, nis, readmitted)
@@ -276,10 +288,14 @@ class Ekf:
         self.P = p
 
 
-def _inv_small(s: np.ndarray) -> np.ndarray:
-    """Inverse of a 1x1 / 2x2 innovation covariance without LAPACK overhead."""
+def _inv_nis(s: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float]:
+    """(S^-1, y^T S^-1 y) of an m x m innovation covariance; m = 2 in plain floats (no LAPACK call)."""
     if s.shape[0] == 2:
-        a, b, c, d = s[0, 0], s[0, 1], s[1, 0], s[1, 1]
+        (a, b), (c, d) = s.tolist()
+        y0, y1 = y.tolist()
         det = a * d - b * c
-        return np.array([[d / det, -b / det], [-c / det, a / det]])
-    return np.linalg.inv(s)
+        i00, i01, i10, i11 = d / det, -b / det, -c / det, a / det
+        nis = y0 * (i00 * y0 + i01 * y1) + y1 * (i10 * y0 + i11 * y1)
+        return np.array([[i00, i01], [i10, i11]]), nis
+    s_inv = np.linalg.inv(s)
+    return s_inv, float(y @ s_inv @ y)

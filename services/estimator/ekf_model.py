@@ -10,6 +10,13 @@ b' = -b / tau + n_b (first-order Gauss-Markov, stationary sigma), with the IMU s
 input. The GNSS bias is the error both antennas of one receiver share (atmosphere, ephemeris, RTK base): it
 varies over tens of seconds, so treating it as white noise would make the filter overconfident.
 
+The yaw rate's noise n_r is not white in continuous time but a yaw acceleration held constant over each gyro
+sample interval (the piecewise-constant "discrete white noise acceleration" model, Bar-Shalom et al. 6.3.3):
+over an interval dt, r gains w ~ N(0, q_r dt) and theta w dt / 2 with it (yaw_rate_noise). White n_r would
+let theta diffuse by q_r dt^3 / 12 per interval even when the gyro pins r at both ends; with q_r large enough
+to follow a car's yaw accelerations that is ~20x the gyro's angle random walk, and a filter that believes it
+leans on the 10 Hz compass far more than it should.
+
 Measurement functions return (z_hat, H) with H the analytic Jacobian (m x n).
 """
 
@@ -116,7 +123,8 @@ class ProcessNoise:
     gnss_bias_tau_s: float = 60.0
 
     def diagonal(self, dim: int) -> np.ndarray:
-        """Continuous noise PSD per state (zero on p and theta); 2 sigma^2 / tau on the GNSS bias."""
+        """Noise PSD per state (zero on p and theta); 2 sigma^2 / tau on the GNSS bias; q_r on r, which enters
+        per gyro interval (yaw_rate_noise), not through half_q."""
         lay = StateLayout.of_dim(dim)
         q = [0.0, 0.0, 0.0, self.q_v + self.accel_density**2, self.q_v + self.accel_density**2, self.q_r]
         if lay.gyro_bias:
@@ -130,10 +138,12 @@ class ProcessNoise:
         return math.exp(-dt / self.gnss_bias_tau_s)
 
     def half_q(self, dim: int, dt: float) -> np.ndarray:
-        """Q_h = Qc dt / 2 (diagonal) for predict_covariance's F (P + Q_h) F^T + Q_h. On the GNSS bias the
-        exact discrete value sigma^2 (1 - a^2) / (1 + a^2), a = gnss_decay(dt): the stationary variance is
-        then sigma^2 for every step length (the trapezoid alone would drift from it at long steps)."""
+        """Q_h = Qc dt / 2 (diagonal) for the trapezoidal prediction F (P + Q_h) F^T + Q_h, zero on r (see
+        yaw_rate_noise). On the GNSS bias the exact discrete value sigma^2 (1 - a^2) / (1 + a^2),
+        a = gnss_decay(dt): the stationary variance is then sigma^2 for every step length (the trapezoid
+        alone would drift from it at long steps)."""
         h = self.diagonal(dim) * (0.5 * dt)
+        h[YR] = 0.0
         gb = StateLayout.of_dim(dim).gb
         if gb >= 0:
             a2 = self.gnss_decay(dt) ** 2
@@ -235,13 +245,14 @@ def discrete_step(
     return xn, f
 
 
-def predict_covariance(p: np.ndarray, f: np.ndarray, q_diag: np.ndarray, dt: float) -> np.ndarray:
-    """P <- F P F^T + Q with the trapezoidal Q = (Qc + F Qc F^T) dt / 2, i.e. F (P + Qc dt/2) F^T + Qc dt/2."""
-    half = q_diag * (0.5 * dt)
-    p = p + np.diag(half)
-    p = f @ p @ f.T
-    p[np.diag_indices_from(p)] += half
-    return p
+def yaw_rate_noise(dim: int, interval_s: float, q_r: float) -> np.ndarray:
+    """Q of one gyro interval dt of constant yaw acceleration w / dt, w ~ N(0, q_r dt): g g^T with g on
+    (theta, r) = sqrt(q_r dt) (dt / 2, 1), rank one. Left out: v's share (w dt / 2 turns v, ~4 % of v's own
+    noise per interval at 15 m/s) and p's (second order in dt); the Jacobian couples them on the next steps."""
+    g = math.sqrt(q_r * interval_s) * np.array([0.5 * interval_s, 1.0])
+    q = np.zeros((dim, dim))
+    q[np.ix_((TH, YR), (TH, YR))] = np.multiply.outer(g, g)
+    return q
 
 
 # ---------------------------------------------------------------- measurements

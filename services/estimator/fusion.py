@@ -59,6 +59,8 @@ class FusionConfig:
     max_future_s: float = 1.0
     init_heading_max_age_s: float = 0.2
     max_predict_dt_s: float = 0.01
+    # the yaw-rate noise is added per gyro interval; with no gyro sample for this long, at other events too
+    yaw_noise_max_s: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -104,6 +106,7 @@ class FusionCore:
         self._future_ns = int(cfg.max_future_s * NS)
         self._prune_ns = 2 * self._window_ns  # the history is pruned (to one window) past two windows
         self._init_age_ns = int(cfg.init_heading_max_age_s * NS)
+        self._yaw_gap_ns = int(cfg.yaw_noise_max_s * NS)
         self._gyro_var = cfg.gyro_sigma**2
         self._imu_mount = SensorMount(cfg.imu_name)
         self._on_final = on_final
@@ -114,6 +117,7 @@ class FusionCore:
         self._init = False
         self._pre_heading: tuple[int, float] | None = None
         self._last_gyro = 0.0
+        self._yaw_t = 0  # stamp up to which the yaw-rate noise is in P
         # history
         self._keys: list[tuple] = []
         self._events: list[_Event] = []
@@ -237,7 +241,7 @@ class FusionCore:
                 ev.outcome = outcome
             # as _snapshot(), inline: one per event
             snaps.append((self._t, ekf.x, ekf.P, ekf.rejections, self._accel, self._init, self._pre_heading,
-                          self._last_gyro))
+                          self._last_gyro, self._yaw_t))
             if ev.kind == IMU:
                 continue
             name = ev.mount.name
@@ -253,9 +257,14 @@ class FusionCore:
             return self._process_pre_init(ev)
         ekf = self._ekf
         rec = self._recorder
-        dt = (ev.stamp - self._t) / NS
-        ekf.predict(dt, self._accel, rec is not None)
-        self._t = ev.stamp
+        stamp = ev.stamp
+        dt = (stamp - self._t) / NS
+        yaw_dt = 0.0  # the yaw-rate noise of the gyro interval that ends here (ekf_model docstring)
+        if kind == IMU or stamp - self._yaw_t > self._yaw_gap_ns:
+            yaw_dt = (stamp - self._yaw_t) / NS
+            self._yaw_t = stamp
+        ekf.predict(dt, self._accel, rec is not None, yaw_dt)
+        self._t = stamp
         if rec is not None:
             x_pred, p_pred = ekf.x, ekf.P
         if kind == IMU:
@@ -309,7 +318,7 @@ class FusionCore:
             p0[PX, PX] += sx * sx + sy * sy
             p0[PY, PY] += sx * sx + sy * sy
         self._ekf.reset(x, p0)
-        self._t = ev.stamp
+        self._t = self._yaw_t = ev.stamp
         self._init = True
         if self._recorder is not None:
             e = self._ekf
@@ -317,11 +326,13 @@ class FusionCore:
 
     def _snapshot(self) -> tuple:
         e = self._ekf
-        return (self._t, e.x, e.P, e.rejections, self._accel, self._init, self._pre_heading, self._last_gyro)
+        return (self._t, e.x, e.P, e.rejections, self._accel, self._init, self._pre_heading, self._last_gyro,
+                self._yaw_t)
 
     def _restore(self, snap: tuple) -> None:
         e = self._ekf
-        self._t, e.x, e.P, e.rejections, self._accel, self._init, self._pre_heading, self._last_gyro = snap
+        (self._t, e.x, e.P, e.rejections, self._accel, self._init, self._pre_heading, self._last_gyro,
+         self._yaw_t) = snap
 
     def _prune(self) -> None:
         """Finalise and drop events older than the window (the last dropped one becomes the base)."""
@@ -377,13 +388,14 @@ class FusionCore:
             i = bisect_right(self._keys, (stamp, math.inf))
             snap = self._snaps[i - 1] if i > 0 else self._base
         t, x, p, _, accel, init = snap[:6]
+        yaw_t = snap[8]
         if not init or t is None or stamp < t:
             raise FusionError(f"no estimate at {stamp} (not initialised or older than the history)")
         ekf = self._ekf
         saved = ekf.x, ekf.P
         try:
             ekf.x, ekf.P = x, p
-            ekf.predict((stamp - t) / NS, accel)
+            ekf.predict((stamp - t) / NS, accel, yaw_noise_s=(stamp - yaw_t) / NS)
             return Estimate(stamp, ekf.x, ekf.P, t, accel)
         finally:
             ekf.x, ekf.P = saved

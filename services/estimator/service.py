@@ -59,6 +59,8 @@ def settings_from_config(config: CarConfig) -> EstimatorSettings:
         "accel_density": n("noise.imu.accel_density_mg_rthz", float, 0.14) * 1e-3 * G,
         "gyro_sigma": math.radians(n("noise.imu.gyro_density_dps_rthz", float, 0.0035)) * math.sqrt(IMU_RATE_HZ),
         "q_bg": math.radians(n("noise.imu.gyro_bias_walk_dps_rthz", float, 0.0005)) ** 2,
+        # the gyro's turn-on bias is the bias state's prior ([services.estimator] initial = {bg = ...} overrides)
+        "initial": InitialSigmas(bg=math.radians(n("noise.imu.gyro_bias_dph", float, 5.0)) / 3600.0),
         "heading_std_floor_rad": math.radians(n("noise.gnss.heading_std_deg", float, 0.3)) * 0.5,
         "correvit_speed_rel": n("noise.correvit.speed_rel", float, 0.002),
         "correvit_angle_std_rad": math.radians(n("noise.correvit.angle_std_deg", float, 0.2)),
@@ -70,7 +72,7 @@ def settings_from_config(config: CarConfig) -> EstimatorSettings:
     for key, v in over.items():
         if key not in fields:
             raise ConfigError(f"{SECTION}.{key}", f"unknown setting; known: {', '.join(sorted(fields))}")
-        values[key] = _coerce(key, v, getattr(EstimatorSettings(), key))
+        values[key] = _coerce(key, v, values.get(key, getattr(EstimatorSettings(), key)))
     s = EstimatorSettings(**values)
     if s.output_delay_s >= s.history_s:
         raise ConfigError(f"{SECTION}.output_delay_s", "must be shorter than history_s")
@@ -97,7 +99,7 @@ def _coerce(key: str, v: Any, default: Any) -> Any:
         if not isinstance(v, dict):
             raise ConfigError(where, "expected a table")
         try:
-            return InitialSigmas(**{k: float(x) for k, x in v.items()})
+            return dataclasses.replace(default, **{k: float(x) for k, x in v.items()})
         except TypeError as e:
             raise ConfigError(where, str(e)) from None
     raise ConfigError(where, "cannot be set from the config")

@@ -58,7 +58,8 @@ def settings_for(spec: DriveSpec, **kw: object) -> EstimatorSettings:
         accel_density=spec.accel_sigma * math.sqrt(1 / 800), q_v=1e-6, q_r=0.1, q_bg=1e-8,
         gyro_sigma=spec.gyro_sigma, initial=InitialSigmas(p=0.1, theta=0.02, v=12.0, r=0.05, bg=0.03),
         gnss_std_floor_m=1e-3, heading_std_floor_rad=1e-4, correvit_speed_rel=0.0, correvit_angle_std_rad=0.0,
-        correvit_std_floor_mps=spec.correvit_sigma, wheel_std_radps=spec.wheel_sigma, wheel_model_std_mps=0.0,
+        correvit_std_floor_mps=spec.correvit_sigma, wheel_std_radps=spec.wheel_sigma,
+        wheel_model_std_mps=0.0, wheel_slip_tau_s=0.0,
         gyro_bias=spec.gyro_bias != 0.0, gnss_bias=False,  # the generator's GNSS errors are white
     )
     base.update(kw)

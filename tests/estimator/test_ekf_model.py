@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from services.estimator.ekf import Ekf
 from services.estimator.ekf_model import (
     MEASUREMENTS,
     TH,
@@ -20,6 +21,7 @@ from services.estimator.ekf_model import (
     jacobian_continuous,
     measure,
     wrap_angle,
+    yaw_rate_noise,
 )
 
 RNG = np.random.default_rng(7)
@@ -164,3 +166,20 @@ def test_initial_covariance() -> None:
     p = InitialSigmas(p=0.5, theta=0.1, v=2.0, r=0.3, bg=0.01).covariance(7)
     np.testing.assert_allclose(np.diag(p), [0.25, 0.25, 0.01, 4.0, 4.0, 0.09, 1e-4])
     assert np.count_nonzero(p - np.diag(np.diag(p))) == 0
+
+
+def test_yaw_noise_moves_heading_only_with_the_yaw_rate() -> None:
+    """Constant yaw acceleration over a gyro interval: with r known at both ends theta gains no variance (a
+    white continuous n_r would add q_r dt^3 / 12, ~20x the gyro's angle random walk at q_r = 0.5)."""
+    dt, q_r = 1.25e-3, 0.5
+    x = np.array([0.0, 0.0, 0.3, 12.0, 0.4, 0.8])
+    q = yaw_rate_noise(6, dt, q_r)
+    g = np.sqrt(q_r * dt) * np.array([0, 0, dt / 2, 0, 0, 1])
+    np.testing.assert_allclose(q, np.multiply.outer(g, g), rtol=1e-12, atol=0)
+    ekf = Ekf(ProcessNoise(accel_density=0.0, q_v=0.0, q_r=q_r))
+    ekf.reset(x, np.zeros((6, 6)))
+    ekf.predict(dt, (0.0, 0.0), yaw_noise_s=dt)
+    assert ekf.P[5, 5] == pytest.approx(q_r * dt)
+    ekf.update("yaw_rate", np.array([ekf.x[5] + 0.01]), np.array([[1e-14]]), SensorMount("imu"))
+    assert ekf.P[2, 2] < 1e-18  # the exact gyro sample pinned the heading too
+    assert ekf.x[2] - (0.3 + 0.8 * dt) == pytest.approx(0.01 * dt / 2)  # the trapezoid's half step

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from services.estimator.ekf_model import SensorMount
+from services.estimator.ekf_model import ProcessNoise, SensorMount
 from services.estimator.fusion import FusionConfig, FusionCore, FusionError
 
 from .synthetic_drive import ANTENNAS, HEADING, NS, T0_NS, DriveSpec, feed, filter_config, make_drive
@@ -139,6 +139,37 @@ def test_initialise_without_heading_uses_wide_heading_sigma() -> None:
     est = core.estimate()
     assert est.P[2, 2] == pytest.approx(cfg.initial.theta_unknown**2)
     assert est.P[0, 0] > 0.5  # lever arm direction unknown
+
+
+def _gyro_only(cfg: FusionConfig, seconds: float, imu_rate: float = 800.0) -> FusionCore:
+    """Initialised at T0 (GNSS + heading), then IMU samples only (no heading or position updates)."""
+    core = FusionCore(cfg)
+    core.add_measurement("heading", T0_NS, [0.2], 1e-6, HEADING)
+    core.add_measurement("gnss", T0_NS, [1.0, 2.0], 1e-4, ANTENNAS[0])
+    for k in range(1, int(seconds * imu_rate) + 1):
+        core.add_imu(T0_NS + round(k * NS / imu_rate), (0.0, 0.0), 0.3)
+    return core
+
+
+def test_heading_diffuses_at_the_gyros_angle_random_walk() -> None:
+    """Without heading updates P_theta grows by the gyro's white noise integrated (sigma^2 / rate per second)
+    however large q_r is: the yaw-rate noise enters per gyro interval (ekf_model docstring)."""
+    sigma = 1.7e-3  # rad/s per sample at 800 Hz
+    cfg = FusionConfig(noise=ProcessNoise(q_r=0.5), gyro_sigma=sigma)
+    p1 = _gyro_only(cfg, 1.0).estimate().P[2, 2]
+    p2 = _gyro_only(cfg, 2.0).estimate().P[2, 2]
+    assert p2 - p1 == pytest.approx(sigma**2 / 800.0, rel=0.1)
+
+
+def test_yaw_rate_noise_accumulates_without_the_imu() -> None:
+    """An IMU outage: the yaw rate's variance keeps growing at q_r (other events add the noise)."""
+    cfg = FusionConfig(noise=ProcessNoise(q_r=0.5))
+    core = _gyro_only(cfg, 0.1)
+    p0 = core.estimate().P[5, 5]
+    t = T0_NS + NS // 10
+    for k in range(1, 21):  # 0.2 s of (uninformative) Correvit only
+        core.add_measurement("correvit", t + k * 10 * MS, [0.0, 0.0], 1e6, {"name": "cv", "p": (1.2, 0.0)})
+    assert core.estimate().P[5, 5] - p0 == pytest.approx(0.5 * 0.2, rel=0.05)
 
 
 def test_state_at_and_staleness(short_drive) -> None:
