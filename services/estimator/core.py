@@ -477,10 +477,10 @@ class EstimatorCore(ServiceCore):
             flags |= DEAD_RECKONING
         outcomes = f.last_outcomes()
         o1, o2 = outcomes.get("gnss1"), outcomes.get("gnss2")
-        if o1 is not None or o2 is not None:
-            newest = max(o[0] for o in (o1, o2) if o is not None)
-            if any(o is not None and o[0] == newest and o[1] == "gated" for o in (o1, o2)):
-                flags |= GNSS_OUTLIER
+        if o1 is None or (o2 is not None and o2[0] > o1[0]):
+            o1, o2 = o2, o1  # o1: the antenna with the newest outcome
+        if o1 is not None and (o1[1] == "gated" or (o2 is not None and o2[0] == o1[0] and o2[1] == "gated")):
+            flags |= GNSS_OUTLIER
         if self._wheel_slip:
             flags |= WHEEL_SLIP
         return flags

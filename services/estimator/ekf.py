@@ -93,6 +93,7 @@ class Ekf:
         self._half_q: dict[tuple[float, float], tuple[np.ndarray, float, np.ndarray]] = {}
         self._gates = {k: self.gating.gate(k, m) for k, m in MEAS_DIM.items()}
         self._readmit = {k: self.gating.readmit(k) for k in MEAS_DIM}
+        self._gate_yaw = self._gates["yaw_rate"]
         self.last_f: np.ndarray = self._eye.copy()
 
     def reset(self, x: np.ndarray, p: np.ndarray) -> None:
@@ -114,7 +115,7 @@ class Ekf:
 
         With record_f the transition of the whole interval is kept in `last_f` (for the RTS smoother).
         """
-        if dt_s < 0.0 or not math.isfinite(dt_s):
+        if not 0.0 <= dt_s < math.inf:  # NaN fails too
             raise EkfError(f"predict needs dt >= 0, got {dt_s}")
         if dt_s == 0.0:
             if record_f:
@@ -206,7 +207,11 @@ class Ekf:
             u = p[:, YR]
             s = float(u[YR]) + r
         nis = y * y / s
-        readmitted = self._gate("yaw_rate", mount, nis)
+        # the common case inline (accepted, no rejection run to reset); the rest as _gate
+        if nis <= self._gate_yaw and not self.rejections.get(mount.name):
+            readmitted: bool | None = False
+        else:
+            readmitted = self._gate("yaw_rate", mount, nis)
         if readmitted is None:
             return UpdateResult(False, nis)
         if readmitted:

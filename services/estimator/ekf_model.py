@@ -229,20 +229,16 @@ def discrete_step(
         f[n - 2, n - 2] = f[n - 1, n - 1] = gnss_decay
     xn = np.array(xl)
     hr = h * r
-    f[0, 2] = -gy * dt
-    f[0, 3] = (c + s * hr) * dt
-    f[0, 4] = (c * hr - s) * dt
-    f[0, 5] = (-gy * h + (c * vy + s * vx) * h) * dt
-    f[1, 2] = gx * dt
-    f[1, 3] = (s - c * hr) * dt
-    f[1, 4] = (s * hr + c) * dt
-    f[1, 5] = (gx * h + (s * vy - c * vx) * h) * dt
-    f[2, 5] = dt
-    f[3, 4] = r * dt
-    f[3, 5] = vy * dt
-    f[4, 3] = -r * dt
-    f[4, 5] = -vx * dt
+    f.put(_F_ENTRIES[n], (  # one call for the 13 entries (rows, cols in _F_CELLS)
+        -gy * dt, (c + s * hr) * dt, (c * hr - s) * dt, (-gy * h + (c * vy + s * vx) * h) * dt,
+        gx * dt, (s - c * hr) * dt, (s * hr + c) * dt, (gx * h + (s * vy - c * vx) * h) * dt,
+        dt, r * dt, vy * dt, -r * dt, -vx * dt))
     return xn, f
+
+
+# the entries of F that discrete_step writes, and their flat indices per state dimension
+_F_CELLS = ((0, 2), (0, 3), (0, 4), (0, 5), (1, 2), (1, 3), (1, 4), (1, 5), (2, 5), (3, 4), (3, 5), (4, 3), (4, 5))
+_F_ENTRIES = {n: np.array([i * n + j for i, j in _F_CELLS]) for n in range(BASE_DIM, BASE_DIM + 4)}
 
 
 def yaw_rate_noise(dim: int, interval_s: float, q_r: float) -> np.ndarray:
