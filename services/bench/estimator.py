@@ -155,6 +155,8 @@ def bench_latency(records, settings, geometry, seconds: float) -> dict:
         pubs: dict[str, zenoh.Publisher] = {}
         wanted = [r for r in records if core.handler_for(r.key) is not None]
         wanted.sort(key=lambda r: r.log_time)
+        gc.collect()
+        gc.freeze()  # as the service does after its build (cli/service_cmds.py); the recording is frozen too
         time.sleep(0.5)  # subscriptions propagate
         t0_wall, t0_rec = time.monotonic_ns(), wanted[0].log_time
         stop_ns = t0_rec + int(seconds * 1e9)
@@ -174,6 +176,7 @@ def bench_latency(records, settings, geometry, seconds: float) -> dict:
         health = node.health()  # the node's own figure: sample arrival -> outputs published
         sub.undeclare()
         node.stop()
+        gc.unfreeze()
         for s in (node_session, sub_session, pub_session):
             s.close()
     finally:

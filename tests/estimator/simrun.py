@@ -1,13 +1,17 @@
 """A simulated run as the estimator sees it, in memory: `fsd sim` (no LiDAR) -> the gateway and ins drivers
 (harness.drive) -> their typed messages, plus the simulator's truth and origin. Also usable from the command
-line for figures on longer runs: python -m tests.estimator.simrun --track trackdrive [--laps N] [--fault ...]."""
+line for figures on longer runs: python -m tests.estimator.simrun --track trackdrive [--laps N] [--seed 0 1 2]
+[--fault ...]."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from dataclasses import dataclass
+
+import numpy as np
 
 from schemas import keys
 from services.gateway.service import build as build_gateway
@@ -42,24 +46,46 @@ def simulate(track: str = "autocross", laps: int | None = None, faults: tuple[st
     return SimRun(out, engine.epoch_ns)
 
 
+def heading_bound(report: dict) -> float:
+    """The causal/smoothed heading ratio the models themselves predict: sqrt(mean P_theta) of the filter over
+    that of the RTS smoother (for a linear Gaussian model with matched noise the Kalman filter is the best
+    causal estimator, so no causal filter beats this ratio on average). Needs evaluate(keep_series=True)."""
+    var = {name: float(np.mean(np.square(report["_series"][name]["sigma3"][:, 2] / 3.0)))
+           for name in ("estimator", "smoother")}
+    return math.sqrt(var["estimator"] / var["smoother"])
+
+
 def main() -> None:
     from services.estimator.eval import evaluate, format_table, public
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--track", default="trackdrive")
     ap.add_argument("--laps", type=int)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, nargs="+", default=[0], help="one run per seed; with several, a summary")
     ap.add_argument("--fault", action="append", default=[])
     ap.add_argument("--json")
     a = ap.parse_args()
-    t0 = time.monotonic()
-    run = simulate(a.track, a.laps, tuple(a.fault), a.seed)
-    rep = evaluate(run.records)
-    print(format_table(rep))
-    print(f"({time.monotonic() - t0:.0f} s)")
-    if a.json:
-        with open(a.json, "w") as f:
-            json.dump(public(rep), f, indent=1)
+    rows = []
+    for seed in a.seed:
+        t0 = time.monotonic()
+        run = simulate(a.track, a.laps, tuple(a.fault), seed)
+        rep = evaluate(run.records, keep_series=True)
+        print(f"seed {seed}:")
+        print(format_table(rep))
+        est, sm = rep["estimator"], rep["baselines"]["smoother"]
+        rows.append({"seed": seed, "nees_mean": est["nees_mean"],
+                     "position_ratio": est["position_rmse_m"] / sm["position_rmse_m"],
+                     "heading_ratio": est["heading_rmse_deg"] / sm["heading_rmse_deg"],
+                     "heading_bound": heading_bound(rep)})
+        print("  heading vs smoother {heading_ratio:.3f} (the models' bound {heading_bound:.3f}), position vs "
+              "smoother {position_ratio:.3f}".format(**rows[-1]), f"({time.monotonic() - t0:.0f} s)")
+        if a.json:
+            with open(a.json if len(a.seed) == 1 else a.json.replace(".json", f"_{seed}.json"), "w") as f:
+                json.dump(public(rep), f, indent=1)
+    if len(rows) > 1:
+        mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "seed"}
+        print("over seeds {}: mean NEES {nees_mean:.2f}, heading ratio {heading_ratio:.3f} (bound "
+              "{heading_bound:.3f}), position ratio {position_ratio:.3f}".format(a.seed, **mean))
 
 
 if __name__ == "__main__":
