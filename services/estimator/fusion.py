@@ -17,7 +17,7 @@ import math
 from bisect import bisect_left, bisect_right
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -63,8 +63,7 @@ class FusionConfig:
     yaw_noise_max_s: float = 0.01
 
 
-@dataclass(frozen=True)
-class Estimate:
+class Estimate(NamedTuple):  # a NamedTuple: built at every output tick, several times cheaper than a dataclass
     """x, P at stamp_ns; newest_ns: stamp of the newest event it includes; accel: the held IMU input."""
 
     stamp_ns: int
@@ -382,16 +381,17 @@ class FusionCore:
         """The estimate predicted to stamp_ns (from the last event at or before it), filter unchanged."""
         self.process_pending()
         stamp = _stamp(stamp_ns)
-        if self._t is not None and stamp >= self._t:
-            snap = self._snapshot()
+        ekf = self._ekf
+        t = self._t
+        if t is not None and stamp >= t:  # the usual case: from the newest event
+            x, p, accel, init, yaw_t = ekf.x, ekf.P, self._accel, self._init, self._yaw_t
         else:
             i = bisect_right(self._keys, (stamp, math.inf))
             snap = self._snaps[i - 1] if i > 0 else self._base
-        t, x, p, _, accel, init = snap[:6]
-        yaw_t = snap[8]
+            t, x, p, _, accel, init = snap[:6]
+            yaw_t = snap[8]
         if not init or t is None or stamp < t:
             raise FusionError(f"no estimate at {stamp} (not initialised or older than the history)")
-        ekf = self._ekf
         saved = ekf.x, ekf.P
         try:
             ekf.x, ekf.P = x, p
