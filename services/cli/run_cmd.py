@@ -60,6 +60,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         # the simulated Ouster's clock is known exactly (like a PTP-synced sensor): the lidar maps its stamps
         # with it, so a simulator that falls behind real time on a loaded machine does not skew them
         "services.lidar.clock.mode": "fixed",
+        # likewise the DCU's receive clock for CAN (services/sim/live.py): the gateway's PPS sync stays valid
+        "sim.can_stamps": "simulated",
+        # the simulator, every service and the recorder share this machine's cores: when it cannot keep real
+        # time the CAN and VN-300 paths fall behind by different amounts (100+ ms apart on 2 cores); the
+        # estimator holds its output that long so each state includes all measurements up to its stamp
+        "services.estimator.output_delay_s": 0.3,
     }
     services = [s for s in PIPELINE if s in registry.BUILDERS]
     print(f"fsd run: {args.track}, router {endpoint}, services sim + {', '.join(services)}, recording to {mcap_path}",

@@ -1,7 +1,11 @@
 """The live simulator: the engine's emissions paced in real time onto the car's real transports.
 
-- CAN frames -> python-can `fsdloop` buses through the loopback hub this process runs ([interfaces.canhub]);
-  receivers stamp them with their own clock on receipt, as socketcan does on the car.
+- CAN frames -> python-can `fsdloop` buses through the loopback hub this process runs ([interfaces.canhub]).
+  [sim] can_stamps = "receive": receivers stamp them with their own clock on receipt, as socketcan does on
+  the car; "simulated": each frame carries the simulated DCU's receive time (the engine's clock model, as in
+  `fsd sim` recordings), so a simulator that falls behind real time on a loaded machine does not look like a
+  DCU clock running 10 % slow to the gateway's PPS sync (which rejects that as implausible drift and then
+  publishes nothing). `fsd run` uses "simulated".
 - VN-300 packets -> a pseudo-terminal whose slave is linked at [interfaces.vn300].port (or UDP), which the ins
   service opens as a serial port.
 - Ouster packets -> UDP on 127.0.0.1 ([interfaces.ouster] ports).
@@ -22,21 +26,26 @@ from services.common.timebase import NS_PER_S, unix_to_gps_ns
 from services.sim.engine import SimEngine
 
 log = logging.getLogger("fsd.sim")
+CAN_STAMPS = ("receive", "simulated")
 
 
 class LiveTransports:
     """Opens the device transports of the car config and writes emissions to them."""
 
-    def __init__(self, config) -> None:
+    def __init__(self, config, can_stamps: str = "receive") -> None:
         import can
 
         from services.canbus.hub import CanHub
         from services.sim.wire_vn300 import PtyWriter, UdpWriter
 
+        if can_stamps not in CAN_STAMPS:
+            raise ValueError(f"sim.can_stamps must be one of {CAN_STAMPS}, got {can_stamps!r}")
+        self.simulated_can_stamps = can_stamps == "simulated"
         hub_cfg = config.section("interfaces.canhub")
         self.hub = CanHub(port=int(hub_cfg.get("port", 0)), host=str(hub_cfg.get("host", "127.0.0.1"))).start()
         self.buses = {
-            bus: can.Bus(channel=str(cfg["channel"]), interface="fsdloop", port=self.hub.port)
+            bus: can.Bus(channel=str(cfg["channel"]), interface="fsdloop", port=self.hub.port,
+                         preserve_timestamps=self.simulated_can_stamps)
             for bus, cfg in config.section("interfaces.can").items()
         }
         vn = config.section("interfaces.vn300")
@@ -56,13 +65,15 @@ class LiveTransports:
                                          imu_port=int(ou.get("imu_port", 7503)))
         self.counts = {"can": 0, "vn300": 0, "ouster": 0, "can_errors": 0}
 
-    def write(self, channel: str, payload: object) -> None:
+    def write(self, channel: str, payload: object, rx_time_s: float = 0.0) -> None:
+        """rx_time_s: the receive time a CAN frame carries (with simulated stamps)."""
         import can
 
         if channel.startswith("can:"):
             aid, data = payload  # type: ignore[misc]
             try:
-                self.buses[channel[4:]].send(can.Message(arbitration_id=aid, data=data, is_extended_id=aid > 0x7FF))
+                self.buses[channel[4:]].send(can.Message(timestamp=rx_time_s, arbitration_id=aid, data=data,
+                                                         is_extended_id=aid > 0x7FF))
                 self.counts["can"] += 1
             except can.CanError:
                 self.counts["can_errors"] += 1
@@ -88,13 +99,15 @@ class LiveTransports:
 class LiveSim:
     """A node-shell Source: runs the engine in real time until the car is done, then sets `stop`."""
 
-    def __init__(self, make_engine: Callable[[int], SimEngine], config, speed: float = 1.0) -> None:
-        self.make_engine, self.config, self.speed = make_engine, config, speed
+    def __init__(self, make_engine: Callable[[int], SimEngine], config, speed: float = 1.0,
+                 can_stamps: str = "receive") -> None:
+        self.make_engine, self.config, self.speed, self.can_stamps = make_engine, config, speed, can_stamps
         self.engine: SimEngine | None = None
         self.transports: LiveTransports | None = None
 
     def __call__(self, emit: Callable[[str, Message], None], stop: threading.Event) -> None:
-        self.transports = LiveTransports(self.config)
+        self.transports = transports = LiveTransports(self.config, self.can_stamps)
+        simulated = transports.simulated_can_stamps
         # The run starts at the next whole second after the engine is built, so that the simulated devices' GPS
         # time is the host's GPS time (building the engine takes a fraction of a second).
         epoch = (unix_to_gps_ns(time.time_ns()) // NS_PER_S + 2) * NS_PER_S
@@ -115,8 +128,12 @@ class LiveSim:
                     time.sleep(delay)
                 if isinstance(e.payload, Message):
                     emit(e.channel, e.payload)
+                elif simulated and e.channel.startswith("can:"):
+                    elapsed = e.t_ns - epoch
+                    rx = engine.dcu.read(e.t_ns, elapsed, engine.faults.clock_step_ns(elapsed / NS_PER_S))
+                    transports.write(e.channel, e.payload, rx / NS_PER_S)
                 else:
-                    self.transports.write(e.channel, e.payload)
+                    transports.write(e.channel, e.payload)
             log.info("simulation finished: %s", self.transports.counts)
         finally:
             self.transports.close()

@@ -34,10 +34,11 @@ def build(config: CarConfig) -> tuple[ServiceCore, Sequence[Source]]:
     lidar = config.get("sim.lidar", bool, True)
     faults = config.get("sim.faults", list, [])
     speed = config.get("sim.speed", float, 1.0)
+    can_stamps = config.get("sim.can_stamps", str, "receive")
 
     def make_engine(epoch_ns: int) -> SimEngine:
         return SimEngine(config, load_track(track_spec, laps), seed=seed, lidar=lidar,
                          faults=FaultPlan.parse(faults, seed), epoch_ns=epoch_ns)
 
-    live = LiveSim(make_engine, config, speed=speed)
+    live = LiveSim(make_engine, config, speed=speed, can_stamps=can_stamps)
     return SimCore(live), [live]
