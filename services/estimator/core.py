@@ -220,7 +220,7 @@ class EstimatorCore(ServiceCore):
 
     def _on_imu(self, key: str, m: Message) -> Sequence[Output]:
         assert isinstance(m, Imu)
-        ax, ay = m.accel.tolist()[:2]
+        ax, ay, _ = m.accel.tolist()
         v = (ax, ay, m.gyro.tolist()[2])
         return self._arrive("imu", m.header.stamp, v, v)
 

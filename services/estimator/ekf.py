@@ -33,6 +33,8 @@ from services.estimator.ekf_model import (
     yaw_rate_noise,
 )
 
+WRAP_SAFE = 3.0  # rad: a heading inside +-WRAP_SAFE after a small correction needs no wrap
+
 
 class EkfError(ValueError):
     """Bad input to the filter (shapes, non-finite values, unknown kind)."""
@@ -224,7 +226,9 @@ class Ekf:
         w = u * (1.0 / sq)  # K = w / sqrt(s): P - K S K^T = P - w w^T, exactly symmetric
         self.P = p - np.multiply.outer(w, w)
         x = x + w * (y / sq)
-        x[TH] = wrap_angle(x[TH])
+        th = float(x[TH])
+        if not -WRAP_SAFE < th < WRAP_SAFE:  # the correction is tiny: only near +-pi can it leave the range
+            x[TH] = wrap_angle(th)
         self.x = x
         return UpdateResult(True, nis)
 

@@ -223,22 +223,23 @@ def discrete_step(
     xl[:5] = (px + gx * dt, py + gy * dt, wrap_angle(th + r * dt), vx + ax * dt, vy + ay * dt)
     n = len(xl)
     f = np.eye(n) if f_out is None else f_out
+    hr = h * r
+    entries = (  # rows, cols in _F_CELLS; one put() for all of them
+        -gy * dt, (c + s * hr) * dt, (c * hr - s) * dt, (-gy * h + (c * vy + s * vx) * h) * dt,
+        gx * dt, (s - c * hr) * dt, (s * hr + c) * dt, (gx * h + (s * vy - c * vx) * h) * dt,
+        dt, r * dt, vy * dt, -r * dt, -vx * dt)
     if n >= 8:
         xl[-2] *= gnss_decay
         xl[-1] *= gnss_decay
-        f[n - 2, n - 2] = f[n - 1, n - 1] = gnss_decay
-    xn = np.array(xl)
-    hr = h * r
-    f.put(_F_ENTRIES[n], (  # one call for the 13 entries (rows, cols in _F_CELLS)
-        -gy * dt, (c + s * hr) * dt, (c * hr - s) * dt, (-gy * h + (c * vy + s * vx) * h) * dt,
-        gx * dt, (s - c * hr) * dt, (s * hr + c) * dt, (gx * h + (s * vy - c * vx) * h) * dt,
-        dt, r * dt, vy * dt, -r * dt, -vx * dt))
-    return xn, f
+        entries += (gnss_decay, gnss_decay)
+    f.put(_F_ENTRIES[n], entries)
+    return np.array(xl), f
 
 
 # the entries of F that discrete_step writes, and their flat indices per state dimension
 _F_CELLS = ((0, 2), (0, 3), (0, 4), (0, 5), (1, 2), (1, 3), (1, 4), (1, 5), (2, 5), (3, 4), (3, 5), (4, 3), (4, 5))
-_F_ENTRIES = {n: np.array([i * n + j for i, j in _F_CELLS]) for n in range(BASE_DIM, BASE_DIM + 4)}
+_F_ENTRIES = {n: np.array([i * n + j for i, j in _F_CELLS] + ([(n - 2) * (n + 1), (n - 1) * (n + 1)] if n >= 8 else []))
+              for n in range(BASE_DIM, BASE_DIM + 4)}  # + the GNSS bias's diagonal
 
 
 def yaw_rate_noise(dim: int, interval_s: float, q_r: float) -> np.ndarray:

@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from services.estimator.ekf import Ekf, GatingConfig, UpdateResult
+from services.estimator.ekf import Ekf, GatingConfig
 from services.estimator.ekf_model import (
     MEAS_DIM,
     PX,
@@ -275,7 +275,9 @@ class FusionCore:
             res = ekf.update(kind, ev.z, ev.r, ev.mount)
         if rec is not None:
             rec(ev.key, ev.stamp, kind, x_pred, p_pred, ekf.last_f, ekf.x, ekf.P)
-        return _outcome(res)
+        if res.accepted:
+            return "readmitted" if res.readmitted else "accepted"
+        return "gated"
 
     def _process_pre_init(self, ev: _Event) -> str:
         kind = ev.kind
@@ -438,12 +440,6 @@ class FusionCore:
         if c is None:
             c = self._counts[kind] = dict.fromkeys(OUTCOMES + REJECTIONS, 0)
         return c
-
-
-def _outcome(res: UpdateResult) -> str:
-    if not res.accepted:
-        return "gated"
-    return "readmitted" if res.readmitted else "accepted"
 
 
 def _stamp(stamp_ns: Any) -> int:
