@@ -197,6 +197,11 @@ class SimEngine:
         g = self.epoch_ns + t_ns
         return -(-g // NS_PER_S) * NS_PER_S
 
+    def dcu_receive_ns(self, t_ns: int) -> int:
+        """The DCU's own clock when it receives something at global time t_ns (offset, drift, clock-jump faults)."""
+        elapsed = t_ns - self.epoch_ns
+        return self.dcu.read(t_ns, elapsed, self.faults.clock_step_ns(elapsed / NS_PER_S))
+
     def emissions(self) -> Iterator[Emission]:
         """Every emission of the run in time order, until the car is done (or t_max)."""
         self._gnss_pending: dict[str, dict] = {}
@@ -289,10 +294,8 @@ def to_records(engine: SimEngine) -> Iterator[Record]:
     seq: dict[str, int] = {}
     pending: list[tuple[int, int, Record]] = []
     order = 0
-    start = engine.epoch_ns
     for e in engine.emissions():
-        elapsed = e.t_ns - start
-        rx = engine.dcu.read(e.t_ns, elapsed, engine.faults.clock_step_ns(elapsed / NS_PER_S))
+        rx = engine.dcu_receive_ns(e.t_ns)
         if isinstance(e.payload, Message):
             key, msg = e.channel, e.payload
         elif e.channel.startswith("can:"):

@@ -129,9 +129,7 @@ class LiveSim:
                 if isinstance(e.payload, Message):
                     emit(e.channel, e.payload)
                 elif simulated and e.channel.startswith("can:"):
-                    elapsed = e.t_ns - epoch
-                    rx = engine.dcu.read(e.t_ns, elapsed, engine.faults.clock_step_ns(elapsed / NS_PER_S))
-                    transports.write(e.channel, e.payload, rx / NS_PER_S)
+                    transports.write(e.channel, e.payload, engine.dcu_receive_ns(e.t_ns) / NS_PER_S)
                 else:
                     transports.write(e.channel, e.payload)
             log.info("simulation finished: %s", self.transports.counts)
