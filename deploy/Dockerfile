@@ -17,6 +17,7 @@ RUN pip install -c constraints.txt . \
 # The built-in car config (simulated defaults) and DBCs; compose mounts the car's own over /etc/fsd.
 COPY deploy/car.toml /etc/fsd/car.toml
 COPY deploy/dbc /etc/fsd/dbc
+COPY deploy/ouster /etc/fsd/ouster
 ENV FSD_CAR_CONFIG=/etc/fsd/car.toml
 
 # Non-root; dialout for the VN-300 serial port. /data is where the recorder writes (a volume).

@@ -73,6 +73,7 @@ TRUTH_CONES = Stream("fsd/truth/cones", m.ConeMap)
 TRUTH_ORIGIN = Stream("fsd/truth/origin", m.EnuReference, "geodetic origin of the simulator's world frame")
 
 HEALTH = Stream("fsd/health/{service}", m.Health)
+CLOCK = Stream("fsd/clock", m.Clock, "simulated time of the live simulator ([runtime] clock = \"sim\")")
 CAN_COMMAND = Stream("fsd/cmd/can/{bus}", m.CanCommand, "frames to send; allow-listed by the gateway")
 
 # Liveliness tokens (not messages): one per running service.

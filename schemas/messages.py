@@ -248,6 +248,18 @@ class TruthState(Message):
 
 
 @dataclass(slots=True)
+class Clock(Message):
+    """Simulated time (ROS's /clock): published by the live simulator every `period_ns` of simulated time, right
+    before the emissions of that instant. stamp: the simulated time on the global base (GPS ns). Services in
+    the simulated-time mode ([runtime] clock = "sim", services/runtime/clock.py) take their receive stamps
+    from it instead of the host clock."""
+
+    FRAME = "time"
+    period_ns: int = field(integer(1, 10**10), "simulated time between two clock messages")
+    speed: float = field(f64(), "the simulator's configured real-time factor (it may run slower)")
+
+
+@dataclass(slots=True)
 class Health(Message):
     """Published by every service at 1 Hz. stamp: wall clock (Unix ns) of the report."""
 

@@ -15,7 +15,6 @@ import pytest
 from services.runtime.loopback import free_port, port_open
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared"
 PY = sys.executable
 
 

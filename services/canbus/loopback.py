@@ -4,7 +4,8 @@
 
 Frames reach every other bus on the same channel connected to the same hub, in send order, bytes exact.
 Receive timestamps are the sender's ``msg.timestamp`` when the *sender* was created with
-``preserve_timestamps=True`` (like python-can's virtual bus), else ``time.time()`` on receipt.
+``preserve_timestamps=True`` (like python-can's virtual bus), else ``clock()`` on receipt (``time.time`` unless
+the receiver was created with another ``clock=``, e.g. the simulated time of services/runtime/clock.py).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import socket
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import can
@@ -39,6 +41,7 @@ class LoopbackBus(can.BusABC):
         receive_own_messages: bool = False,
         preserve_timestamps: bool = False,
         connect_timeout: float = 5.0,
+        clock: Callable[[], float] | None = None,
         **kwargs: Any,
     ) -> None:
         host = check_loopback(str(host))
@@ -48,6 +51,7 @@ class LoopbackBus(can.BusABC):
         self._channel = str(channel)
         self._own = receive_own_messages
         self._preserve = preserve_timestamps
+        self._clock = clock or time.time
         self._own_queue: deque[can.Message] = deque()
         self._send_lock = threading.Lock()
         self._buf = bytearray()
@@ -73,7 +77,7 @@ class LoopbackBus(can.BusABC):
         except OSError as exc:
             raise can.CanOperationError(f"fsdloop send failed: {exc}") from exc
         if self._own:
-            own = unpack_frame(body[1:], self._channel, time.time())
+            own = unpack_frame(body[1:], self._channel, self._clock())
             own.is_rx = False
             self._own_queue.append(own)
 
@@ -114,7 +118,7 @@ class LoopbackBus(can.BusABC):
         if body[:1] != b"F":
             raise can.CanOperationError(f"fsdloop: unexpected record type {body[:1]!r}")
         try:
-            return unpack_frame(body[1:], self._channel, time.time())
+            return unpack_frame(body[1:], self._channel, self._clock())
         except (ProtocolError, ValueError) as exc:
             raise can.CanOperationError(f"fsdloop: bad frame from the hub: {exc}") from exc
 

@@ -1,7 +1,8 @@
 """`fsd run`: the main job. Router, the live simulated car, every service and the recorder, supervised.
 
 Writes runs/<timestamp>/run.mcap (plus logs/, status.json, summary.json, report.json), shows progress (lap,
-time, message rates) and ends with a summary and the estimator's evaluation report against the truth.
+time, message rates) and ends with a summary and the report: what the services published live against the same
+recording re-processed offline from its raw keys, per figure, and the services that failed (exit 1).
 The run's ports and device paths are chosen per run and handed to the children through
 $FSD_CONFIG_OVERRIDES, so two runs never collide.
 """
@@ -24,18 +25,58 @@ PY = sys.executable
 # Services started by `fsd run` besides the simulator, in start order (those that exist).
 PIPELINE = ("gateway", "ins", "lidar", "estimator", "slam")
 LINGER_S = 1.5  # after the car stops: let the last messages flow through the pipeline into the recording
+LAG_WARN_MS = 500.0  # --clock wall: warn whenever the simulator is this far behind real time
+CLOCK_LINES = {
+    "sim": "clock: simulated time (fsd/clock): every receive stamp is the simulator's time, so the simulator may "
+           "fall behind real time on this machine without changing any content",
+    "wall": "clock: wall (this machine's clock), as on the car: receive stamps are honest only while the "
+            "simulator keeps real time (a warning shows whenever it is > 0.5 s behind)",
+}
+
+
+def _sim_details(sup) -> dict | None:
+    sim = next((c for c in sup.children if c.name == "sim"), None)
+    return None if sim is None or sim.health is None else sim.health.details
 
 
 def _progress(sup) -> str | None:
-    sim = next((c for c in sup.children if c.name == "sim"), None)
-    if sim is None or sim.health is None:
+    d = _sim_details(sup)
+    if d is None:
         return "waiting for the simulator ..."
-    d = sim.health.details
     rates = {c.name: round(sum(c.health.out_rates.values())) for c in sup.children if c.health}
     lag = d.get("lag_ms", 0.0)
-    warn = f"  (simulator {lag:.0f} ms behind real time: machine overloaded)" if lag > 50 else ""
+    rtf = d.get("real_time_factor")
+    if d.get("clock_sim"):
+        pace = f"x{rtf:.2f} real time, " if rtf is not None else ""
+        warn = f"  ({pace}{lag / 1e3:.1f} s behind: simulated-time clock, content unaffected)" if lag > 50 else ""
+        unit = "msg/sim-s"
+    else:
+        warn = f"  (WARNING: simulator {lag:.0f} ms behind real time: receive stamps off by that)" if lag > 50 else ""
+        unit = "msg/s"
     return (f"lap {int(d.get('lap', 0))}  sim time {d.get('sim_s', 0.0):6.1f} s{warn}  "
-            f"out msg/s {' '.join(f'{k}={v}' for k, v in rates.items())}")
+            f"out {unit} {' '.join(f'{k}={v}' for k, v in rates.items())}")
+
+
+class _LagWarning:
+    """--clock wall: a warning line (stderr) for each simulator health report more than LAG_WARN_MS behind."""
+
+    def __init__(self) -> None:
+        self._seen: object = None
+        self.warnings = 0
+
+    def __call__(self, sup) -> None:
+        sim = next((c for c in sup.children if c.name == "sim"), None)
+        h = sim.health if sim is not None else None
+        if h is None or h is self._seen:
+            return
+        self._seen = h
+        lag = h.details.get("lag_ms", 0.0)
+        if lag > LAG_WARN_MS and not h.details.get("clock_sim"):
+            self.warnings += 1
+            print(f"fsd run: WARNING: the simulator is {lag / 1e3:.2f} s behind real time at sim time "
+                  f"{h.details.get('sim_s', 0.0):.1f} s: with --clock wall every receive stamp (lidar clock "
+                  "estimation, CAN, recorder) is off by that; use --clock sim on this machine",
+                  file=sys.stderr, flush=True)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -57,11 +98,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         "sim.lidar": not args.no_lidar,
         "sim.faults": args.fault,
         "sim.speed": args.speed,
-        # the simulated Ouster's clock is known exactly (like a PTP-synced sensor): the lidar maps its stamps
-        # with it, so a simulator that falls behind real time on a loaded machine does not skew them
-        "services.lidar.clock.mode": "fixed",
-        # likewise the DCU's receive clock for CAN (services/sim/live.py): the gateway's PPS sync stays valid
-        "sim.can_stamps": "simulated",
+        # every process's receive stamps (services/runtime/clock.py): "sim" follows the simulator's fsd/clock,
+        # so the lidar's own clock estimation ("receive") runs on honest stamps however far the simulator lags
+        "runtime.clock": args.clock,
+        # ... and on this machine also from a shared file the simulator writes ahead of each instant's data
+        # (over Zenoh alone an overloaded router lets the sensors' UDP packets overtake the clock)
+        "runtime.clock_file": str((run_dir / "sim.clock").resolve()) if args.clock == "sim" else "",
+        # CAN: in simulated time the simulated DCU's receive clock stamps the frames (its clock model, the
+        # equivalent for CAN); with the wall clock the gateway's receivers stamp them on receipt, as on the car
+        "sim.can_stamps": "simulated" if args.clock == "sim" else "receive",
         # the simulator, every service and the recorder share this machine's cores: when it cannot keep real
         # time the CAN and VN-300 paths fall behind by different amounts (100+ ms apart on 2 cores); the
         # estimator holds its output that long so each state includes all measurements up to its stamp
@@ -70,16 +115,19 @@ def cmd_run(args: argparse.Namespace) -> int:
     services = [s for s in PIPELINE if s in registry.BUILDERS]
     print(f"fsd run: {args.track}, router {endpoint}, services sim + {', '.join(services)}, recording to {mcap_path}",
           flush=True)
-    recorder = ("recorder", [PY, "-m", "services.cli.main", "record", "-o", str(mcap_path), "--connect", endpoint])
+    print(f"fsd run: {CLOCK_LINES[args.clock]}", flush=True)
+    recorder = ("recorder", [PY, "-m", "services.cli.main", "record", "-o", str(mcap_path), "--connect", endpoint,
+                             "--clock", args.clock, "--clock-file", overrides["runtime.clock_file"]])
     sim = ("sim", [PY, "-m", "services.cli.main", "service", "sim"])
     sup = Supervisor(services, endpoint=endpoint, config_path=args.config, log_dir=run_dir / "logs",
                      status_file=run_dir / "status.json", extra=[recorder], oneshot=[sim],
-                     env={"FSD_CONFIG_OVERRIDES": json.dumps(overrides)})
-    # the recorder first, so that nothing the simulator sends is missed
+                     env={"FSD_CONFIG_OVERRIDES": json.dumps(overrides)}, hold_oneshot=True)
+    # the recorder first, so that nothing the simulator sends is missed; the simulator once every service and
+    # the recorder report health (hold_oneshot): none misses the start of the run while importing its libraries
     sup.children.sort(key=lambda c: {"router": 0, "recorder": 1, "sim": 9}.get(c.name, 5))
     t0 = time.monotonic()
     sup.run(show_table=True, duration_s=args.duration, table_period_s=2.0, status_hook=_progress,
-            linger_s=LINGER_S)
+            linger_s=LINGER_S, poll_hook=_LagWarning() if args.clock == "wall" else None)
     wall = time.monotonic() - t0
     stats = mcap_io.summary(mcap_path) if mcap_path.exists() else {}
     sim_child = next(c for c in sup.children if c.name == "sim")
@@ -92,34 +140,45 @@ def cmd_run(args: argparse.Namespace) -> int:
         "keys": {k: {"count": v["count"], "rate_hz": round(v["rate_hz"], 2), "seq_gaps": v["seq_gaps"]}
                  for k, v in sorted(stats.items())},
         "restarts": {c.name: c.restarts for c in sup.children},
+        # the children's config on top of the file: the report re-processes the recording with it (to repeat
+        # that: FSD_CONFIG_OVERRIDES="$(jq -c .config_overrides summary.json)" fsd eval --rerun run.mcap)
+        "config_overrides": overrides,
     }
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps(summary, indent=2))
-    report = _report(mcap_path, run_dir, args.config)
+    report, failed = _report(mcap_path, run_dir, args.config, overrides)
     if report is not None:
         print(report)
-    return 0 if sim_child.finished or args.duration else 1
+    return 0 if (sim_child.finished or args.duration) and not failed else 1
 
 
-def _report(mcap_path: Path, run_dir: Path, config_path: str | None) -> str | None:
-    """The whole stack (estimator + baselines, lidar, slam) against the truth, as tables; JSON in report.json."""
-    from services.pipeline.report import EvalError, format_report, full_report, public
+def _report(mcap_path: Path, run_dir: Path, config_path: str | None, overrides: dict) -> tuple[str | None, bool]:
+    """(text, a service failed): what the services published live against the same recording re-processed
+    offline from its raw keys with the run's config (services.pipeline.compare); JSON in report.json."""
+    from services.pipeline.compare import format_rerun, rerun_report
+    from services.pipeline.report import EvalError, public
     from services.runtime import carconfig
 
     if not mcap_path.exists():
-        return None
+        return None, False
+    print("fsd run: scoring the recording as recorded, and re-processing it offline from its raw keys ...",
+          flush=True)
     try:
-        report = full_report(mcap_io.read_records(mcap_path), carconfig.load(config_path))
+        report = rerun_report(mcap_io.read_records(mcap_path), carconfig.load(config_path, overrides),
+                              progress=lambda line: print(f"fsd run: offline {line}", flush=True))
     except EvalError as e:
-        return f"no evaluation: {e}"
+        return f"no evaluation: {e}", True
     (run_dir / "report.json").write_text(json.dumps(public(report), indent=2))
-    return format_report(report)
+    return format_rerun(report), bool(report["failures"])
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="the main job: simulated car + every service + recording + report")
     add_scenario_args(p, default_track="autocross")
     p.add_argument("--speed", type=float, default=1.0, help="real-time factor of the simulator")
+    p.add_argument("--clock", choices=("sim", "wall"), default="sim",
+                   help="receive stamps from the simulator's time (sim, default: honest however far it lags) or "
+                        "this machine's clock (wall: as on the car, honest only while the simulator keeps real time)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: when the car is done)")
     p.add_argument("--out-dir", default="runs", help="parent folder of the run folder")
     p.add_argument("--connect", help="router endpoint (default: a free loopback port)")

@@ -10,6 +10,7 @@ import sys
 
 from services import registry
 from services.runtime import carconfig, zsession
+from services.runtime import clock as runtime_clock
 
 
 def cmd_service(args: argparse.Namespace) -> int:
@@ -17,9 +18,14 @@ def cmd_service(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.name} %(levelname)s %(message)s")
     config = carconfig.load(args.config)
+    # the process's clock ([runtime] clock), before the build: the service's sources take it when made
+    clock = runtime_clock.install(runtime_clock.from_config(config))
     core, sources = registry.build(args.name, config)
     session = zsession.open_client(args.connect)
-    node = Node(core, session, sources=sources, name=args.name, block=args.block)
+    clock.attach(session)
+    logging.getLogger("fsd.clock").info("clock: %s", "simulated time (fsd/clock)" if clock.name == "sim"
+                                        else "wall (host clock)")
+    node = Node(core, session, sources=sources, name=args.name, block=args.block, clock=clock)
     # what exists now (modules, config, DBC tables, the core) lives as long as the process: frozen, the
     # cyclic collector stops traversing it on every full collection (shorter pauses on the message path)
     gc.collect()

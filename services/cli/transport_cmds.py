@@ -12,6 +12,7 @@ import time
 
 from schemas import SchemaError, decode, keys, to_plain
 from services.recorder import mcap_io
+from services.runtime import clock as runtime_clock
 from services.runtime import zsession
 from services.runtime.node import install_stop_signals
 
@@ -26,7 +27,10 @@ def cmd_record(args: argparse.Namespace) -> int:
     stop = threading.Event()
     install_stop_signals(stop)
     session = zsession.open_client(args.connect)
-    rec = LiveRecorder(session, args.output, args.keyexpr or [keys.EVERYTHING], compression=args.compression)
+    clock = runtime_clock.make(args.clock, args.clock_file)
+    clock.attach(session)
+    rec = LiveRecorder(session, args.output, args.keyexpr or [keys.EVERYTHING], compression=args.compression,
+                       clock=clock)
     rec.start()
     print(f"recording {', '.join(rec.keyexprs)} -> {args.output} (Ctrl-C to stop)", file=sys.stderr, flush=True)
     t_end = time.monotonic() + args.duration if args.duration else None
@@ -179,6 +183,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--count", type=int, help="stop after this many messages")
     p.add_argument("--compression", default="lz4", choices=["none", "lz4", "zstd"])
+    p.add_argument("--clock", default="wall", choices=runtime_clock.MODES,
+                   help="receive times (log_time) from the host clock or the simulator's fsd/clock")
+    p.add_argument("--clock-file", help="with --clock sim: the simulator's same-machine clock file ([runtime] "
+                                        "clock_file)")
     add_connect(p)
     p.set_defaults(func=cmd_record)
 

@@ -78,7 +78,7 @@ class Geometry:
 
 @dataclass(frozen=True)
 class EstimatorSettings:
-    """Everything tunable ([services.estimator] with defaults from [noise.*]); SI units, angles rad."""
+    """Everything tunable ([services.estimator], noise from [services.estimator.noise.*]); SI, angles rad."""
 
     output_rate_hz: float = 200.0
     history_s: float = 0.5
@@ -86,7 +86,7 @@ class EstimatorSettings:
     max_future_s: float = 1.0
     reset_after_rejections: int = 400  # consecutive late/future messages that mean the time line jumped
     gyro_bias: bool = True
-    # the GNSS error both antennas share: a 2-state first-order Gauss-Markov bias (defaults: [noise.gnss])
+    # the GNSS error both antennas share: a 2-state first-order Gauss-Markov bias (.noise.gnss of the config)
     gnss_bias: bool = True
     gnss_bias_std_m: float = 0.015
     gnss_bias_tau_s: float = 60.0

@@ -1,10 +1,12 @@
 """The estimator service's builder: settings and sensor geometry from the car config, the core, no sources.
 
 [services.estimator] overrides any EstimatorSettings field by name (e.g. output_rate_hz, history_s,
-gnss_std_inflation, wheel_slip_abs_mps, timeouts_s = {imu = 0.02, ...}); the noise defaults come from
-[noise.imu], [noise.gnss], [noise.correvit], [noise.wheels]. The GNSS bias state (gnss_bias_std_m,
-gnss_bias_tau_s) defaults to the active profile's common error, [noise.gnss] <profile>_correlated_std_m (or,
-when absent, the whole <profile>_std_m: the conservative reading), and correlated_tau_s.
+gnss_std_inflation, wheel_slip_abs_mps, timeouts_s = {imu = 0.02, ...}); the noise defaults come from the
+estimator's own assumption about the car's sensors, [services.estimator.noise.imu|gnss|correvit|wheels], never
+from the simulator's truth ([sim.noise.*]). The GNSS bias state (gnss_bias_std_m, gnss_bias_tau_s) defaults to
+the common error of the profile the car's receiver runs ([services.estimator.noise.gnss] profile):
+<profile>_correlated_std_m (or, when absent, the whole <profile>_std_m: the conservative reading), and
+correlated_tau_s.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import numpy as np
 
 from services.estimator.core import EstimatorCore, EstimatorSettings, Geometry
 from services.estimator.ekf_model import InitialSigmas
-from services.runtime.carconfig import CarConfig, ConfigError
+from services.runtime.carconfig import GNSS_PROFILES, CarConfig, ConfigError
 from services.runtime.core import ServiceCore
 from services.runtime.node import Source
 
@@ -49,24 +51,54 @@ def geometry_from_config(config: CarConfig) -> Geometry:
     )
 
 
-def settings_from_config(config: CarConfig) -> EstimatorSettings:
-    n = config.get
-    profile = n("noise.gnss.profile", str, "rtk")
-    gnss_total = n(f"noise.gnss.{profile}_std_m", float, EstimatorSettings.gnss_bias_std_m)
-    noise: dict[str, Any] = {
-        "gnss_bias_std_m": n(f"noise.gnss.{profile}_correlated_std_m", float, gnss_total),
-        "gnss_bias_tau_s": n("noise.gnss.correlated_tau_s", float, EstimatorSettings.gnss_bias_tau_s),
-        "accel_density": n("noise.imu.accel_density_mg_rthz", float, 0.14) * 1e-3 * G,
-        "gyro_sigma": math.radians(n("noise.imu.gyro_density_dps_rthz", float, 0.0035)) * math.sqrt(IMU_RATE_HZ),
-        "q_bg": math.radians(n("noise.imu.gyro_bias_walk_dps_rthz", float, 0.0005)) ** 2,
+NOISE = f"{SECTION}.noise"
+# the keys of [services.estimator.noise.<sensor>] (units in the names, as the data sheets give them)
+NOISE_KEYS = {
+    "imu": ("gyro_density_dps_rthz", "gyro_bias_dph", "gyro_bias_walk_dps_rthz", "accel_density_mg_rthz"),
+    "gnss": ("profile", "correlated_tau_s", "heading_std_deg",
+             *(f"{p}_{k}" for p in GNSS_PROFILES for k in ("std_m", "correlated_std_m"))),
+    "correvit": ("speed_rel", "angle_std_deg"),
+    "wheels": ("omega_std_radps",),
+}
+
+
+def noise_from_config(config: CarConfig) -> dict[str, Any]:
+    """EstimatorSettings' noise fields from [services.estimator.noise.*] (missing keys: the data-sheet defaults)."""
+    for sensor, table in config.section(NOISE).items():
+        if sensor not in NOISE_KEYS:
+            raise ConfigError(f"{NOISE}.{sensor}", f"unknown sensor; known: {', '.join(NOISE_KEYS)}")
+        if not isinstance(table, dict):
+            raise ConfigError(f"{NOISE}.{sensor}", "expected a table")
+        for key in table:
+            if key not in NOISE_KEYS[sensor]:
+                raise ConfigError(f"{NOISE}.{sensor}.{key}",
+                                  f"unknown key; known: {', '.join(sorted(NOISE_KEYS[sensor]))}")
+
+    def n(key: str, default: float) -> float:
+        return config.get(f"{NOISE}.{key}", float, default)
+
+    profile = config.get(f"{NOISE}.gnss.profile", str, "rtk")
+    gnss_total = n(f"gnss.{profile}_std_m", EstimatorSettings.gnss_bias_std_m)
+    return {
+        "gnss_bias_std_m": n(f"gnss.{profile}_correlated_std_m", gnss_total),
+        "gnss_bias_tau_s": n("gnss.correlated_tau_s", EstimatorSettings.gnss_bias_tau_s),
+        "accel_density": n("imu.accel_density_mg_rthz", 0.14) * 1e-3 * G,
+        "gyro_sigma": math.radians(n("imu.gyro_density_dps_rthz", 0.0035)) * math.sqrt(IMU_RATE_HZ),
+        "q_bg": math.radians(n("imu.gyro_bias_walk_dps_rthz", 0.0005)) ** 2,
         # the gyro's turn-on bias is the bias state's prior ([services.estimator] initial = {bg = ...} overrides)
-        "initial": InitialSigmas(bg=math.radians(n("noise.imu.gyro_bias_dph", float, 5.0)) / 3600.0),
-        "heading_std_floor_rad": math.radians(n("noise.gnss.heading_std_deg", float, 0.3)) * 0.5,
-        "correvit_speed_rel": n("noise.correvit.speed_rel", float, 0.002),
-        "correvit_angle_std_rad": math.radians(n("noise.correvit.angle_std_deg", float, 0.2)),
-        "wheel_std_radps": n("noise.wheels.omega_std_radps", float, 0.05),
+        "initial": InitialSigmas(bg=math.radians(n("imu.gyro_bias_dph", 5.0)) / 3600.0),
+        "heading_std_floor_rad": math.radians(n("gnss.heading_std_deg", 0.3)) * 0.5,
+        "correvit_speed_rel": n("correvit.speed_rel", 0.002),
+        "correvit_angle_std_rad": math.radians(n("correvit.angle_std_deg", 0.2)),
+        "wheel_std_radps": n("wheels.omega_std_radps", 0.05),
     }
+
+
+def settings_from_config(config: CarConfig) -> EstimatorSettings:
+    """[services.estimator] and its noise tables only: nothing the simulator draws from."""
+    noise = noise_from_config(config)
     over = dict(config.section(SECTION))
+    over.pop("noise", None)
     fields = {f.name: f for f in dataclasses.fields(EstimatorSettings)}
     values: dict[str, Any] = dict(noise)
     for key, v in over.items():

@@ -2,8 +2,10 @@
 project's fsdloop) that reads frames as a node Source and writes command frames, and `LogFileSource` (a
 candump .log / ASC / BLF file replayed as if received).
 
-Frames are emitted as CanFrame on ``fsd/raw/can/<bus>`` with rx_time_ns = the frame's receive timestamp (ns)
-and header.stamp = ``stamp_of(rx_time_ns)`` (the core's best global estimate, 0 before one exists). Bus
+Frames are emitted as CanFrame on ``fsd/raw/can/<bus>`` with rx_time_ns = the frame's receive timestamp (ns; when
+the interface gives none, now on the runtime clock of services/runtime/clock.py as Unix ns: the host clock, or
+the simulator's time with [runtime] clock = "sim") and header.stamp = ``stamp_of(rx_time_ns)`` (the core's best
+global estimate, 0 before one exists). Bus
 errors never stop a source: error frames, receive/send errors, BusState ERROR/PASSIVE and reconnects are
 counted in a `BusStatus` whose snapshot the core merges into health ``details``.
 """
@@ -22,7 +24,9 @@ import can
 
 from schemas import Header, keys
 from schemas.messages import CanFrame
+from services.common.timebase import gps_to_unix_ns
 from services.gateway.canlog import CanLogError, bus_name, open_log
+from services.runtime import clock as runtime_clock
 from services.runtime.node import Emit
 
 log = logging.getLogger("fsd.gateway")
@@ -71,10 +75,15 @@ def merged_health(statuses: Mapping[str, BusStatus]) -> Callable[[], dict[str, f
     return snapshot
 
 
-def to_frame(msg: can.Message, bus: str, stamp_of: StampOf | None, live: bool = True) -> CanFrame:
+def to_frame(msg: can.Message, bus: str, stamp_of: StampOf | None, live: bool = True,
+             clock: runtime_clock.Clock | None = None) -> CanFrame:
     """A python-can message -> CanFrame; rx_time_ns from msg.timestamp (float s near 1.7e9 resolves ~0.24 us, so
-    it is rounded to the microsecond, candump's resolution), or (live) now if the interface gave none."""
-    rx = round(msg.timestamp * 1e6) * 1000 if msg.timestamp > 0 or not live else time.time_ns()
+    it is rounded to the microsecond, candump's resolution), or (live) now on `clock` (default the process's)
+    as Unix ns if the interface gave none."""
+    if msg.timestamp > 0 or not live:
+        rx = round(msg.timestamp * 1e6) * 1000
+    else:
+        rx = max(0, gps_to_unix_ns(runtime_clock.receive_stamp(clock or runtime_clock.current())))
     data = bytes(msg.data)
     return CanFrame(
         header=Header(stamp_of(rx) if stamp_of else 0, 0, ""),
@@ -104,9 +113,14 @@ class CanPort:
         backoff_s: tuple[float, float] = (0.2, 5.0),
         poll_s: float = 0.1,
         state_period_s: float = 1.0,
+        clock: runtime_clock.Clock | None = None,
     ) -> None:
         self.bus, self.interface, self.channel = bus, interface, channel
+        self.clock = clock or runtime_clock.current()
         self.options = dict(options or {})
+        if interface == "fsdloop" and self.clock.name != "wall":
+            # the loopback bus stamps frames without preserved stamps on receipt: in the runtime clock's time
+            self.options.setdefault("clock", runtime_clock.unix_seconds(self.clock))
         self.stamp_of = stamp_of
         self.status = BusStatus(bus)
         self._factory = factory
@@ -188,7 +202,7 @@ class CanPort:
                     self.status.add("remote_frames")
                     continue
                 self.status.add("frames")
-                emit(self.key, to_frame(msg, self.bus, self.stamp_of))
+                emit(self.key, to_frame(msg, self.bus, self.stamp_of, clock=self.clock))
         finally:
             self._close()
 

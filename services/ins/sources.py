@@ -1,9 +1,10 @@
 """VN-300 byte sources of the ins service (node `Source`s: callable(emit, stop_event), each in its own thread).
 
-Each emits `RawPacket(source, data=chunk, rx_time_ns=time.time_ns())` on RAW_VN300 with header.stamp = the
-receive time mapped Unix -> GPS (the best global estimate on a host without a disciplined clock; the core
-stamps its outputs with the packets' own GPS times). Chunks are whatever the transport delivers: the core's
-parser handles any split.
+Each emits `RawPacket(source, data=chunk, rx_time_ns)` on RAW_VN300 with header.stamp = the receive time on the
+global base from the runtime clock (services/runtime/clock.py: the host clock mapped Unix -> GPS, the best
+global estimate on a host without a disciplined clock, or the simulator's time with [runtime] clock = "sim";
+the core stamps its outputs with the packets' own GPS times) and rx_time_ns = that time as Unix ns. Chunks are
+whatever the transport delivers: the core's parser handles any split.
 """
 
 from __future__ import annotations
@@ -20,8 +21,9 @@ import serial
 
 from schemas import Message, keys
 from schemas.messages import RawPacket
-from services.common.timebase import unix_to_gps_ns
+from services.common.timebase import gps_to_unix_ns
 from services.ins.vn300_outputs import register_commands
+from services.runtime import clock as runtime_clock
 
 log = logging.getLogger("fsd.ins")
 
@@ -35,10 +37,10 @@ def source_name(where: str) -> str:
     return name if len(name) <= SOURCE_MAX else "vn300:..." + name[-(SOURCE_MAX - 9):]
 
 
-def raw_packet(source: str, data: bytes) -> RawPacket:
-    rx = time.time_ns()
-    msg = RawPacket(source=source, data=bytes(data), rx_time_ns=rx)
-    msg.header.stamp = unix_to_gps_ns(rx)
+def raw_packet(source: str, data: bytes, clock: runtime_clock.Clock | None = None) -> RawPacket:
+    stamp = runtime_clock.receive_stamp(clock or runtime_clock.current())
+    msg = RawPacket(source=source, data=bytes(data), rx_time_ns=max(0, gps_to_unix_ns(stamp)))
+    msg.header.stamp = stamp
     return msg
 
 
@@ -67,8 +69,10 @@ class SerialSource:
         configure_outputs: bool = True,
         commands: Sequence[bytes] | None = None,
         backoff_s: tuple[float, float] = (0.05, 2.0),
+        clock: runtime_clock.Clock | None = None,
     ) -> None:
         self.port = port
+        self.clock = clock or runtime_clock.current()
         self.baudrate = baudrate
         self.commands = list(register_commands() if commands is None else commands) if configure_outputs else []
         self.name = source_name(port)
@@ -117,14 +121,14 @@ class SerialSource:
             if waiting:
                 data += ser.read(waiting)
             self.chunks += 1
-            emit(RAW_KEY, raw_packet(self.name, data))
+            emit(RAW_KEY, raw_packet(self.name, data, self.clock))
 
 
 class UdpSource:
     """One RawPacket per datagram received on host:port (loopback unless `allow_remote`)."""
 
     def __init__(self, port: int, host: str = "127.0.0.1", allow_remote: bool = False,
-                 backoff_s: tuple[float, float] = (0.05, 2.0)) -> None:
+                 backoff_s: tuple[float, float] = (0.05, 2.0), clock: runtime_clock.Clock | None = None) -> None:
         if not allow_remote and not ipaddress.ip_address(host).is_loopback:
             raise ValueError(f"vn300 UDP source binds loopback only unless allow_remote: {host}")
         self.host, self.port = host, int(port)
@@ -132,6 +136,7 @@ class UdpSource:
         self.backoff_s = backoff_s
         self.bound = threading.Event()
         self.chunks = 0
+        self.clock = clock or runtime_clock.current()
 
     def __call__(self, emit: Emit, stop: threading.Event) -> None:
         backoff = _Backoff(*self.backoff_s)
@@ -153,7 +158,7 @@ class UdpSource:
                     except TimeoutError:
                         continue
                     self.chunks += 1
-                    emit(RAW_KEY, raw_packet(self.name, data))
+                    emit(RAW_KEY, raw_packet(self.name, data, self.clock))
             except OSError as e:
                 log.warning("vn300: udp receive failed: %s", e)
                 backoff.wait(stop)
@@ -165,13 +170,15 @@ class UdpSource:
 class FileSource:
     """A raw capture replayed in chunks; stops at end of file. `bytes_per_s` paces it (None: as fast as read)."""
 
-    def __init__(self, path: str | os.PathLike, chunk: int = 4096, bytes_per_s: float | None = None) -> None:
+    def __init__(self, path: str | os.PathLike, chunk: int = 4096, bytes_per_s: float | None = None,
+                 clock: runtime_clock.Clock | None = None) -> None:
         self.path = os.fspath(path)
         self.chunk = int(chunk)
         self.bytes_per_s = bytes_per_s
         self.name = source_name(f"file:{os.path.basename(self.path)}")
         self.chunks = 0
         self.done = threading.Event()
+        self.clock = clock or runtime_clock.current()
 
     def __call__(self, emit: Emit, stop: threading.Event) -> None:
         try:
@@ -182,7 +189,7 @@ class FileSource:
                     if not data:
                         break
                     self.chunks += 1
-                    emit(RAW_KEY, raw_packet(self.name, data))
+                    emit(RAW_KEY, raw_packet(self.name, data, self.clock))
                     sent += len(data)
                     if self.bytes_per_s:
                         ahead = sent / self.bytes_per_s - (time.monotonic() - t0)

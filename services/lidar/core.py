@@ -2,22 +2,28 @@
 
 Inputs: RAW_OUSTER_META (SensorMetadata; or a metadata file from the settings), RAW_OUSTER_LIDAR and
 RAW_OUSTER_IMU (RawPacket, header.stamp = receive time on the global base), STATE or TRUTH_STATE (for motion
-correction, per `settings.motion`). A scan is processed as soon as its window's last column arrives (or when a
+correction, per `settings.motion`). A scan is complete when its window's last column arrives (or when a
 newer frame starts, if that packet was lost). Its stamp is the time of its newest column on the global base
-(`timing.ClockMap`); cones are in body at that stamp. Bad input is rejected and counted, never raised:
-no_metadata, bad_metadata, bad_packet (size, type), bad_imu_packet, bad_state; invalid or missing columns and
-CRC errors are counted by the scan assembler (details()).
+(`timing.ClockMap`); cones are in body at that stamp. With motion correction, a complete scan waits
+(`services.runtime.align`, bounded by `settings.align`) until a state at or after that stamp has arrived, then
+is processed: a late state is waited for, not extrapolated, so the cones are the same live and offline. Bad input
+is rejected and counted, never raised:
+no_metadata, bad_metadata, bad_packet (size, type), bad_imu_packet, bad_state, and the aligner's wait_expired,
+queue_full, out_of_order, end_of_input; invalid or missing columns and CRC errors are counted by the scan
+assembler (details()).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
 from schemas import Header, Message, keys
 from schemas import messages as m
-from services.lidar.motion import ColumnMotion, PoseBuffer, column_motion
+from services.common.posebuffer import PoseBuffer
+from services.lidar.motion import ColumnMotion, column_motion
 from services.lidar.odometry import KissOdometry
 from services.lidar.ouster_meta import MetadataError, SensorInfo
 from services.lidar.ouster_packets import PacketError, PacketFormat, decode_imu_packet, decode_lidar_packet
@@ -25,12 +31,21 @@ from services.lidar.ouster_scan import LidarScan, ScanAssembler
 from services.lidar.pipeline import ConePipeline, ScanCones
 from services.lidar.settings import LidarSettings
 from services.lidar.timing import ClockMap
+from services.runtime.align import Batch, StampAligner
 from services.runtime.core import Output, ServiceCore
 
 CONES_KEY = keys.CONES.key()
 OBSTACLES_KEY = keys.LIDAR_OBSTACLES.key()
 ODOMETRY_KEY = keys.LIDAR_ODOMETRY.key()
 IMU_KEY = keys.LIDAR_IMU.key()
+
+
+class _Pending(NamedTuple):
+    """A complete scan waiting for its state: the scan, its column times (global ns, 0 = missing), its stamp."""
+
+    scan: LidarScan
+    times: np.ndarray
+    t_ref: int
 
 
 class LidarCore(ServiceCore):
@@ -40,7 +55,10 @@ class LidarCore(ServiceCore):
         super().__init__()
         self.settings = settings
         self.clock = ClockMap(settings.clock)
-        self.poses = PoseBuffer()
+        # a state buffer of 1 s; columns before its oldest state (at start-up) follow that state's twist back
+        self.poses = PoseBuffer(horizon_s=1.0, max_extrapolation_s=0.3)
+        self.align: StampAligner[_Pending] | None = None if settings.motion == "none" else StampAligner(
+            settings.align)
         self.info: SensorInfo | None = None
         self._meta_text: str | None = None
         self.scans = 0
@@ -92,10 +110,12 @@ class LidarCore(ServiceCore):
             x, y, th = (float(v) for v in msg.pose)
             vx, vy, r = float(msg.vel[0]), float(msg.vel[1]), float(msg.yaw_rate)
         try:
-            self.poses.add(msg.header.stamp, x, y, th, vx, vy, r)
+            self.poses.add(msg.header.stamp, (x, y, th), (vx, vy, r))
         except ValueError as e:
             self.reject("bad_state", str(e))
-        return ()
+            return ()
+        assert self.align is not None
+        return self._released(self.align.advance(msg.header.stamp))
 
     # --- IMU -------------------------------------------------------------------------------------------------
     def _on_imu(self, key: str, msg: Message) -> Sequence[Output]:
@@ -135,14 +155,37 @@ class LidarCore(ServiceCore):
                 scans.append(last)
         out: list[Output] = []
         for scan in scans:
-            out.extend(self.process_scan(scan))
+            out.extend(self._complete(scan))
         return out
 
     def close(self) -> Sequence[Output]:
         if self.info is None:
             return ()
         scan = self.assembler.flush()
-        return self.process_scan(scan) if scan is not None else ()
+        out = self._complete(scan) if scan is not None else []
+        if self.align is not None:
+            out.extend(self._released(self.align.flush()))
+        return out
+
+    def _complete(self, scan: LidarScan) -> list[Output]:
+        """A complete scan: its column times on the global base now (the clock map moves on), then processed
+        at once without motion correction, or queued until the state covers its newest column."""
+        if int(scan.valid.sum()) < self.settings.min_columns * self._expected_cols:
+            self.counts["dropped_incomplete_scans"] += 1
+            return []
+        times = np.where(scan.valid, self.clock.to_global(scan.timestamp), 0)
+        pending = _Pending(scan, times, int(times.max()))
+        if self.align is None:
+            return self._process(pending)
+        return self._released(self.align.offer(pending.t_ref, pending))
+
+    def _released(self, batch: Batch[_Pending]) -> list[Output]:
+        for r in batch.rejected:
+            self.reject(r.reason, f"scan {r.stamp}: no state at its newest column")
+        out: list[Output] = []
+        for _, pending in batch.ready:
+            out.extend(self._process(pending))
+        return out
 
     def _motion(self, times: np.ndarray, t_ref: int) -> ColumnMotion | None:
         if self.settings.motion == "none":
@@ -156,15 +199,10 @@ class LidarCore(ServiceCore):
         full[valid] = poses[:-1]
         return column_motion(full, poses[-1])
 
-    def process_scan(self, scan: LidarScan) -> list[Output]:
-        """One assembled scan -> its outputs (CONES, LIDAR_OBSTACLES, LIDAR_ODOMETRY)."""
+    def _process(self, pending: _Pending) -> list[Output]:
+        """One scan -> its outputs (CONES, LIDAR_OBSTACLES, LIDAR_ODOMETRY)."""
         s = self.settings
-        if int(scan.valid.sum()) < s.min_columns * self._expected_cols:
-            self.counts["dropped_incomplete_scans"] += 1
-            return []
-        times = self.clock.to_global(scan.timestamp)
-        times = np.where(scan.valid, times, 0)
-        t_ref = int(times.max())
+        scan, times, t_ref = pending
         res = self.pipeline.process(scan.range, scan.reflectivity, self._motion(times, t_ref))
         self.scans += 1
         self.last_cones = len(res.xy)
@@ -194,6 +232,8 @@ class LidarCore(ServiceCore):
 
     def details(self) -> dict[str, float]:
         d: dict[str, float] = {"scans": float(self.scans), "cones_last_scan": float(self.last_cones)}
+        if self.align is not None:
+            d |= {"align.waiting": float(len(self.align)), "align.waited": float(self.align.waited)}
         if self.info is not None:
             d.update({f"scan.{k}": float(v) for k, v in self.assembler.counters.items()})
         if self.clock.ready:

@@ -3,9 +3,10 @@
 Per CONES message at stamp t: the true cones are moved into body with the true pose at t (interpolated) and
 matched one-to-one to the detections, nearest pairs first, within `gate_m`. Ranges are from the LiDAR's
 position in body (`sensor_xy`, default the car config's mounting). recall_by_range: matched / true cones in
-the bin; precision: matched / detections within 30 m; colour accuracy: matched cones whose colour is right
-(UNKNOWN counts as wrong); position_error_m over matched cones; latency_ms: log_time - stamp of the CONES
-records (the receive / publish time minus the scan's newest column).
+the bin (recall: over every bin); precision: matched / detections within 30 m; colour accuracy (per bin and
+over every bin): matched cones whose colour is right (UNKNOWN counts as wrong); position_error_m over matched
+cones; latency_ms: log_time - stamp of the CONES records (the receive / publish time minus the scan's newest
+column).
 """
 
 from __future__ import annotations
@@ -112,8 +113,10 @@ def evaluate_lidar(records: Iterable, sensor_xy: Iterable[float] | None = None, 
     lat = _percentiles(latency)
     return {"lidar": {
         "recall_by_range": {k: ratio(n_hit[k], n_true[k]) for k in names},
+        "recall": ratio(sum(n_hit.values()), sum(n_true.values())),
         "precision": ratio(n_det_ok, n_det),
         "colour_accuracy_by_range": {k: ratio(n_col[k], n_hit[k]) for k in names},
+        "colour_accuracy": ratio(sum(n_col.values()), sum(n_hit.values())),
         "position_error_m": _percentiles(errors),
         "latency_ms": {"p50": lat["median"], "p95": lat["p95"]},
         "scans": len(dets),

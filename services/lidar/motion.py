@@ -1,19 +1,20 @@
 """Motion correction: move each column's points into the body frame at the scan's reference stamp.
 
-The vehicle's planar pose over the sweep comes from a buffer of states (the estimator's VehicleState or the
-simulator's TruthState): poses are interpolated linearly (yaw unwrapped) and extrapolated past the newest
-state with its body twist (vx, vy, r), so a scan that ends a few ms after the last state still gets corrected.
-The relative transform of column time t to t_ref is T(t_ref)^-1 T(t), one (cos, sin, tx, ty) per column.
+The vehicle's planar pose over the sweep comes from the common buffer of states (services.common.posebuffer:
+the estimator's VehicleState or the simulator's TruthState), interpolated at each column's time; the lidar core
+waits (services.runtime.align) until a state at or after the scan's newest column has arrived, so nothing is
+extrapolated past the newest state. The relative transform of column time t to t_ref is T(t_ref)^-1 T(t), one
+(cos, sin, tx, ty) per column.
 """
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
-NS_PER_S = 1_000_000_000
+from services.common.angles import wrap
+
 MOTION_SOURCES = ("state", "truth", "none")
 
 
@@ -42,53 +43,6 @@ class ColumnMotion:
         return out
 
 
-class PoseBuffer:
-    """Recent planar states (t_ns, x, y, yaw, vx, vy, r) in enu, in stamp order (late ones are dropped)."""
-
-    def __init__(self, horizon_s: float = 1.0, max_gap_s: float = 0.3) -> None:
-        self._buf: deque[tuple[float, ...]] = deque()
-        self.horizon_ns = int(horizon_s * NS_PER_S)
-        self.max_gap_ns = int(max_gap_s * NS_PER_S)
-        self.dropped_late = 0
-
-    def __len__(self) -> int:
-        return len(self._buf)
-
-    def add(self, t_ns: int, x: float, y: float, yaw: float, vx: float, vy: float, r: float) -> None:
-        vals = (x, y, yaw, vx, vy, r)
-        if not all(np.isfinite(vals)):
-            raise ValueError("non-finite state")
-        if self._buf and t_ns <= self._buf[-1][0]:
-            self.dropped_late += 1
-            return
-        self._buf.append((float(t_ns), *vals))
-        while self._buf and self._buf[0][0] < t_ns - self.horizon_ns:
-            self._buf.popleft()
-
-    def poses(self, times_ns: np.ndarray) -> np.ndarray | None:
-        """(N, 3) x, y, yaw (unwrapped) at the times, or None if no state lies within max_gap of them."""
-        if not self._buf:
-            return None
-        a = np.array(self._buf)
-        t = np.asarray(times_ns, dtype=np.float64)
-        if t.min() > a[-1, 0] + self.max_gap_ns or t.max() < a[0, 0] - self.max_gap_ns:
-            return None
-        yaw = np.unwrap(a[:, 3])
-        out = np.column_stack([np.interp(t, a[:, 0], a[:, 1]), np.interp(t, a[:, 0], a[:, 2]),
-                               np.interp(t, a[:, 0], yaw)])
-        for end, mask in ((-1, t > a[-1, 0]), (0, t < a[0, 0])):
-            if mask.any():  # constant twist beyond the buffer's ends
-                _, x0, y0, _, vx, vy, r = a[end]
-                dt = (t[mask] - a[end, 0]) / NS_PER_S
-                th0 = yaw[end]
-                th = th0 + r * dt
-                mid = th0 + 0.5 * r * dt
-                out[mask, 0] = x0 + (np.cos(mid) * vx - np.sin(mid) * vy) * dt
-                out[mask, 1] = y0 + (np.sin(mid) * vx + np.cos(mid) * vy) * dt
-                out[mask, 2] = th
-        return out
-
-
 def column_motion(poses: np.ndarray, ref_pose: np.ndarray) -> ColumnMotion:
     """Poses (W, 3) of the columns and the pose at t_ref -> the transforms T_ref^-1 T_col."""
     dth = poses[:, 2] - ref_pose[2]
@@ -101,5 +55,5 @@ def relative_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Pose b expressed in the frame of pose a (planar x, y, yaw)."""
     c, s = np.cos(a[2]), np.sin(a[2])
     dx, dy = b[0] - a[0], b[1] - a[1]
-    dth = (b[2] - a[2] + np.pi) % (2 * np.pi) - np.pi
+    dth = wrap(b[2] - a[2])
     return np.array([c * dx + s * dy, -s * dx + c * dy, dth])

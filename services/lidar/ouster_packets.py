@@ -352,6 +352,68 @@ def encode_lidar_packet(fmt: PacketFormat, *, frame_id: int, timestamps: object,
     return bytes(raw)
 
 
+def encode_lidar_packets(fmt: PacketFormat, *, frame_id: int, timestamps: object, measurement_ids: object,
+                         range_mm: object, reflectivity: object, signal: object | None = None,
+                         near_ir: object | None = None) -> list[bytes]:
+    """Consecutive packets of one frame at once (the simulator's sweeps): (N,) column arrays and (H, N) pixel
+    arrays, N a multiple of columns_per_packet, all columns valid, nominal encoders. The same bytes as
+    `encode_lidar_packet` on each columns_per_packet slice, in one vectorised pass (LEGACY; other profiles
+    take the per-packet path)."""
+    h, c = fmt.pixels_per_column, fmt.columns_per_packet
+    ts_all = np.asarray(timestamps)
+    n = ts_all.shape[0] if ts_all.ndim == 1 else -1
+    if n <= 0 or n % c:
+        raise PacketError(f"timestamps: need (N,) with N a multiple of {c}, got shape {ts_all.shape}")
+    if not fmt.legacy:
+        sl = [slice(i, i + c) for i in range(0, n, c)]
+        none = signal is None, near_ir is None
+        return [encode_lidar_packet(fmt, frame_id=frame_id, timestamps=ts_all[k],
+                                    measurement_ids=np.asarray(measurement_ids)[k],
+                                    range_mm=np.asarray(range_mm)[:, k], reflectivity=np.asarray(reflectivity)[:, k],
+                                    signal=None if none[0] else np.asarray(signal)[:, k],
+                                    near_ir=None if none[1] else np.asarray(near_ir)[:, k]) for k in sl]
+    if not 0 <= frame_id <= 0xFFFF:
+        raise PacketError(f"frame_id {frame_id} out of u16 range")
+    p = n // c
+    ts = _column_array(ts_all, n, "timestamps", np.uint64)
+    mid = _column_array(measurement_ids, n, "measurement_ids", np.uint16)
+    pkts = np.zeros(p, dtype=fmt.dtype)
+    cols = pkts["cols"].reshape(n)  # LEGACY packets are their columns back to back: one (N,) view
+    cols["timestamp"] = ts
+    cols["measurement_id"] = mid
+    cols["frame_id"] = frame_id
+    cols["encoder"] = (mid.astype(np.uint64) * ENCODER_TICKS_PER_REV // fmt.columns_per_frame).astype(np.uint32)
+    cols["status"] = LEGACY_VALID
+    px = cols["px"]  # (N, H)
+    rng = _pixels(range_mm, h, n, "range_mm", fmt.range_mask * fmt.range_multiplier)
+    rng += fmt.range_multiplier // 2
+    rng //= fmt.range_multiplier
+    px["word"] = np.minimum(rng, fmt.range_mask, out=rng).T
+    px["refl"] = _pixels(reflectivity, h, n, "reflectivity", 0xFFFF).T
+    if near_ir is not None:
+        nir = _pixels(near_ir, h, n, "near_ir", 0xFFFF)
+        if fmt.nir_scale != 1:
+            nir += fmt.nir_scale // 2
+            nir //= fmt.nir_scale
+            np.minimum(nir, 0xFF, out=nir)
+        px["nir"] = nir.T
+    if fmt.has_signal and signal is not None:
+        px["signal"] = _pixels(signal, h, n, "signal", 0xFFFF).T
+    raw = pkts.tobytes()
+    size = fmt.dtype.itemsize
+    return [raw[i * size:(i + 1) * size] for i in range(p)]
+
+
+def _pixels(values: object, h: int, n: int, name: str, vmax: int) -> np.ndarray:
+    """`_pixel_array` with one temporary: the same values."""
+    arr = np.array(values, dtype=np.float64)
+    if arr.shape != (h, n):
+        raise PacketError(f"{name}: need shape ({h}, {n}), got {arr.shape}")
+    np.rint(arr, out=arr)
+    np.clip(arr, 0, vmax, out=arr)
+    return arr.astype(np.uint64)
+
+
 def encode_lidar_packet_legacy(timestamps: object, measurement_ids: object, frame_id: int, encoders: object | None,
                                range_mm: object, reflectivity: object, signal: object, near_ir: object,
                                valid: object | None = None, columns_per_frame: int = 1024) -> bytes:

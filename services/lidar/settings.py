@@ -15,6 +15,7 @@ from services.lidar.motion import MOTION_SOURCES
 from services.lidar.odometry import OdometryParams
 from services.lidar.pipeline import PipelineParams
 from services.lidar.timing import NS_PER_S, ClockParams
+from services.runtime.align import AlignError, AlignParams
 from services.runtime.carconfig import CarConfig, ConfigError
 
 SECTION = "services.lidar"
@@ -28,6 +29,7 @@ class LidarSettings:
     pipeline: PipelineParams = field(default_factory=PipelineParams)
     clock: ClockParams = field(default_factory=ClockParams)
     odometry: OdometryParams = field(default_factory=OdometryParams)
+    align: AlignParams = field(default_factory=AlignParams)  # how long a scan may wait for its state
     motion: str = "state"
     metadata_path: Path | None = None
     obstacles_every: int = 4  # publish every n-th non-ground point on LIDAR_OBSTACLES (0: none)
@@ -48,8 +50,12 @@ def _params(cfg: CarConfig, key: str, cls: type, default: object) -> object:
 
 def from_config(cfg: CarConfig, **overrides: object) -> LidarSettings:
     """[services.lidar] keys: motion, metadata, obstacles_every, min_columns, clock (mode, window_s,
-    min_latency_ms), odometry (enabled, voxel_m, ...), and the pipeline tables ground, cluster, check,
-    noise, colour (blue, yellow, orange, white, black reflectivities; sigma_log, min_confidence, ...)."""
+    min_latency_ms; with mode "fixed" also offset_s, drift_ppm, ref_gps_s), odometry (enabled, voxel_m, ...),
+    and the pipeline tables ground, cluster, check, noise (PositionNoise: range_std_m, ...), colour (blue,
+    yellow, orange, white, black reflectivities; sigma_log, min_confidence, ...).
+
+    Only [services.lidar], [mounting.lidar] and [vehicle] are read: the simulator's [sim.noise.lidar] and
+    [sim.clocks] are its truth, not the product's assumption."""
     m = cfg.mounting("lidar")
     ground_z = float(cfg.cad_to_body([0.0, 0.0, cfg.get("vehicle.ground_cad_z", float)])[2])
     s = cfg.section(SECTION)
@@ -57,10 +63,18 @@ def from_config(cfg: CarConfig, **overrides: object) -> LidarSettings:
     mode = clock_t.pop("mode", "receive")
     clock = ClockParams(mode=mode, window_s=float(clock_t.pop("window_s", 2.0)),
                         min_latency_ns=round(float(clock_t.pop("min_latency_ms", 0.0)) * 1e6))
+    # "fixed": the sensor's clock as configured here (sensor = GPS + offset + drift * (GPS - ref)); the keys are
+    # allowed in the other modes too (ignored), so a config can keep the figures while it switches modes
+    fixed = {k: clock_t.pop(k) for k in ("offset_s", "drift_ppm", "ref_gps_s") if k in clock_t}
     if mode == "fixed":
-        clock = replace(clock, offset_ns=round(cfg.get("clocks.ouster_offset_s", float, 0.0) * NS_PER_S),
-                        drift_ppm=cfg.get("clocks.ouster_drift_ppm", float, 0.0),
-                        ref_ns=round(cfg.get("clocks.ouster_ref_gps_s", float, 0.0) * NS_PER_S))
+        if "offset_s" not in fixed:
+            raise ConfigError(f"{SECTION}.clock.offset_s", 'missing: mode "fixed" needs offset_s (and drift_ppm, '
+                                                          "ref_gps_s) here")
+        vals = {k: cfg.get(f"{SECTION}.clock.{k}", float, 0.0) for k in ("offset_s", "drift_ppm", "ref_gps_s")}
+        if vals["drift_ppm"] != 0.0 and "ref_gps_s" not in fixed:
+            raise ConfigError(f"{SECTION}.clock.ref_gps_s", "missing: a drift needs the GPS time it counts from")
+        clock = replace(clock, offset_ns=round(vals["offset_s"] * NS_PER_S), drift_ppm=vals["drift_ppm"],
+                        ref_ns=round(vals["ref_gps_s"] * NS_PER_S))
     if clock_t:
         raise ConfigError(f"{SECTION}.clock", f"unknown keys {sorted(clock_t)}")
     colour_t = dict(cfg.section(f"{SECTION}.colour"))
@@ -74,13 +88,16 @@ def from_config(cfg: CarConfig, **overrides: object) -> LidarSettings:
         ground=_params(cfg, "ground", GroundParams, GroundParams()),
         cluster=_params(cfg, "cluster", ClusterParams, ClusterParams()),
         check=_params(cfg, "check", ConeCheck, ConeCheck()),
-        noise=_params(cfg, "noise", PositionNoise,
-                      PositionNoise(range_std_m=cfg.get("noise.lidar.range_std_m", float, 0.015))),
+        noise=_params(cfg, "noise", PositionNoise, PositionNoise()),
         colour=colour)
     odo = _params(cfg, "odometry", OdometryParams, OdometryParams())
+    try:
+        align = _params(cfg, "align", AlignParams, AlignParams())
+    except AlignError as e:
+        raise ConfigError(f"{SECTION}.align", str(e)) from None
     meta = s.get("metadata", "")
     kwargs: dict = dict(mount_xyz=m.xyz.copy(), mount_rotation=m.rotation.copy(), ground_z=ground_z,
-                        pipeline=pipe, clock=clock, odometry=odo, motion=str(s.get("motion", "state")),
+                        pipeline=pipe, clock=clock, odometry=odo, align=align, motion=str(s.get("motion", "state")),
                         metadata_path=cfg.resolve_path(f"{SECTION}.metadata") if meta else None,
                         obstacles_every=int(s.get("obstacles_every", 4)),
                         min_columns=float(s.get("min_columns", 0.5)))

@@ -1,8 +1,10 @@
 """UDP sources of the lidar service (node `Source`s: callable(emit, stop_event), each in its own thread).
 
-Each datagram becomes `RawPacket(source="ouster:PORT", data, rx_time_ns=time.time_ns())` on RAW_OUSTER_LIDAR
-or RAW_OUSTER_IMU, header.stamp = the receive time mapped Unix -> GPS (the host's best global estimate; the
-core maps the packets' own timestamps with it). Binds to the configured host (loopback by default).
+Each datagram becomes `RawPacket(source="ouster:PORT", data, rx_time_ns)` on RAW_OUSTER_LIDAR or RAW_OUSTER_IMU,
+header.stamp = the receive time on the global base from the runtime clock (services/runtime/clock.py: the host
+clock, or the simulator's time with [runtime] clock = "sim"; the core's "receive" clock estimation maps the
+packets' own timestamps with it), rx_time_ns = that time as Unix ns (the host's clock with the wall clock).
+Binds to the configured host (loopback by default).
 """
 
 from __future__ import annotations
@@ -10,12 +12,12 @@ from __future__ import annotations
 import logging
 import socket
 import threading
-import time
 from collections.abc import Callable
 
 from schemas import Message, keys
 from schemas.messages import RawPacket
-from services.common.timebase import unix_to_gps_ns
+from services.common.timebase import gps_to_unix_ns
+from services.runtime import clock as runtime_clock
 
 log = logging.getLogger("fsd.lidar")
 Emit = Callable[[str, Message], None]
@@ -26,7 +28,8 @@ KEYS = {"lidar": keys.RAW_OUSTER_LIDAR.key(), "imu": keys.RAW_OUSTER_IMU.key()}
 class UdpPacketSource:
     """Receives one port's datagrams until stop is set (polls stop every `poll_s`)."""
 
-    def __init__(self, host: str, port: int, kind: str, poll_s: float = 0.2, rcvbuf: int = 8 << 20) -> None:
+    def __init__(self, host: str, port: int, kind: str, poll_s: float = 0.2, rcvbuf: int = 8 << 20,
+                 clock: runtime_clock.Clock | None = None) -> None:
         if kind not in KEYS:
             raise ValueError(f"kind must be one of {sorted(KEYS)}")
         self.host, self.port, self.kind = host, port, kind
@@ -35,6 +38,7 @@ class UdpPacketSource:
         self.poll_s, self.rcvbuf = poll_s, rcvbuf
         self.received = 0
         self.bound = threading.Event()
+        self.clock = clock or runtime_clock.current()
 
     def __call__(self, emit: Emit, stop: threading.Event) -> None:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -50,9 +54,9 @@ class UdpPacketSource:
                     data = sock.recv(MAX_DATAGRAM)
                 except TimeoutError:
                     continue
-                rx = time.time_ns()
-                msg = RawPacket(source=self.name, data=data, rx_time_ns=rx)
-                msg.header.stamp = unix_to_gps_ns(rx)
+                stamp = runtime_clock.receive_stamp(self.clock)
+                msg = RawPacket(source=self.name, data=data, rx_time_ns=max(0, gps_to_unix_ns(stamp)))
+                msg.header.stamp = stamp
                 self.received += 1
                 emit(self.key, msg)
         except OSError as e:

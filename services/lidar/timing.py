@@ -7,7 +7,7 @@ minimum over a sliding window (default 2 s) minus a known minimum transport late
 all-time minimum, follows the sensor's drift (tens of ppm: 60 us over 2 s). Modes:
 
 - "receive": the windowed minimum above (default; no configuration needed);
-- "fixed": a configured offset and drift (e.g. the simulator's [clocks] ouster_offset_s / ouster_drift_ppm);
+- "fixed": a configured offset and drift ([services.lidar.clock] offset_s / drift_ppm / ref_gps_s);
 - "identity": the sensor already runs on the global base (PTP to GPS time).
 """
 

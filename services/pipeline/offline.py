@@ -39,7 +39,9 @@ class Stage:
     # any of them present: the service ran already (GNSS_TIME, published by gateway and ins, is no evidence)
     outputs: tuple[Stream, ...]
     triggers: tuple[Stream, ...]  # none of them present: nothing to run on
-    timed: Stream | None = None  # time each handle() of this input (the service's update)
+    # time each handle() whose outputs include this stream (the service's update: with time alignment the input
+    # that releases a scan may be a state, not the scan itself)
+    timed: Stream | None = None
 
 
 STAGES: tuple[Stage, ...] = (
@@ -48,7 +50,7 @@ STAGES: tuple[Stage, ...] = (
     Stage("estimator", (keys.STATE,), (keys.IMU,)),
     Stage("lidar", (keys.CONES, keys.LIDAR_ODOMETRY, keys.LIDAR_OBSTACLES, keys.LIDAR_IMU),
           (keys.RAW_OUSTER_LIDAR,)),
-    Stage("slam", (keys.SLAM_POSE, keys.SLAM_MAP), (keys.CONES,), timed=keys.CONES),
+    Stage("slam", (keys.SLAM_POSE, keys.SLAM_MAP), (keys.CONES,), timed=keys.SLAM_POSE),
 )
 SERVICES: tuple[str, ...] = tuple(s.service for s in STAGES)
 
@@ -64,7 +66,7 @@ class StageResult:
     outputs: dict[str, int] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
     wall_s: float = 0.0
-    handle_s: list[float] = field(default_factory=list)  # per timed input (Stage.timed), seconds
+    handle_s: list[float] = field(default_factory=list)  # per handle() with a Stage.timed output, seconds
 
     def summary(self) -> dict:
         if not self.ran:
@@ -91,7 +93,8 @@ def _present(streams: Sequence[Stream], present_keys: set[str]) -> bool:
 
 
 def _guard(core: ServiceCore, timed: Stream | None, times: list[float]) -> None:
-    """Wrap the core's handle (instance attribute): count exceptions as the node does, time `timed` inputs."""
+    """Wrap the core's handle (instance attribute): count exceptions as the node does, time the handles that
+    output `timed`."""
     inner = core.handle
 
     def handle(key: str, msg):  # type: ignore[no-untyped-def]
@@ -102,7 +105,7 @@ def _guard(core: ServiceCore, timed: Stream | None, times: list[float]) -> None:
             core.counts["handler_errors"] += 1
             core.last_error = f"{type(e).__name__}: {e}"
             out = ()
-        if timed is not None and timed.matches(key):
+        if timed is not None and any(timed.matches(k) for k, _ in out):
             times.append(time.perf_counter() - t0)
         return out
 

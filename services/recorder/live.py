@@ -2,6 +2,8 @@
 
 The Zenoh callback only appends (key, bytes, receive time) to a deque; a writer thread reads the header
 (stamp, seq) and writes MCAP. Nothing is decoded beyond the header, which keeps it lossless at high rates.
+The receive time (MCAP log_time: replay pacing, the lidar's latency figures) is read from `clock`
+(services/runtime/clock.py): the host clock, or the simulator's time (`fsd record --clock sim`, `fsd run`).
 """
 
 from __future__ import annotations
@@ -15,8 +17,8 @@ from collections.abc import Sequence
 import zenoh
 
 from schemas import keys
-from services.common.timebase import unix_to_gps_ns
 from services.recorder.mcap_io import McapSink, record_from_sample
+from services.runtime import clock as runtime_clock
 from services.runtime.core import GapCounter
 from services.runtime.health import HealthPublisher, make_health
 from services.runtime.stats import RateMeter
@@ -28,8 +30,10 @@ class LiveRecorder:
     name = "recorder"
 
     def __init__(self, session: zenoh.Session, out: str, keyexprs: Sequence[str] = (keys.EVERYTHING,),
-                 compression: str = "lz4", metadata: dict | None = None) -> None:
+                 compression: str = "lz4", metadata: dict | None = None,
+                 clock: runtime_clock.Clock | None = None) -> None:
         self.session = session
+        self.clock = clock or runtime_clock.current()
         self.keyexprs = list(keyexprs) or [keys.EVERYTHING]
         self.sink = McapSink(out, compression=compression, metadata=metadata)
         self._q: collections.deque = collections.deque()
@@ -46,7 +50,7 @@ class LiveRecorder:
         self._token: zenoh.LivelinessToken | None = None
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        self._q.append((str(sample.key_expr), sample.payload.to_bytes(), unix_to_gps_ns(time.time_ns())))
+        self._q.append((str(sample.key_expr), sample.payload.to_bytes(), runtime_clock.receive_stamp(self.clock)))
         self._wake.set()
 
     def _writer(self) -> None:
@@ -69,7 +73,7 @@ class LiveRecorder:
             self.name, self._started, in_rates={"all": self.rates.rates().get("all", 0.0)},
             out_rates={}, counts={"received": self.received, "bytes": self.bytes, "seq_gaps": self.gaps.gaps,
                                   "queued": len(self._q)},
-            latency_p50_ms=float("nan"), latency_p99_ms=float("nan"), last_error="", details={},
+            latency_p50_ms=float("nan"), latency_p99_ms=float("nan"), last_error="", details=self.clock.details(),
         )
 
     def start(self) -> None:

@@ -69,8 +69,20 @@ _SPEC: dict[str, type | tuple[type, ...]] = {
     "vehicle.cog_cad_xyz": list,
     "vehicle.ground_cad_z": float,
     "zenoh.connect": list,
-    "noise.gnss.profile": str,
 }
+GNSS_PROFILES = ("rtk", "sbas", "standalone")
+# Where each reader's noise and clock figures live: the simulator's truth and the product's assumption apart,
+# so that the simulator's guesses never set the filter (and a simulated NEES is not consistent by construction).
+SIM_NOISE = "sim.noise"  # imu, gnss, correvit, wheels, steering, brakes, lidar: what the simulator draws from
+SIM_CLOCKS = "sim.clocks"  # dcu_*, ouster_*: the simulated devices' clocks
+ESTIMATOR_NOISE = "services.estimator.noise"  # imu, gnss, correvit, wheels: what the estimator assumes
+# [noise.<sensor>] of older configs -> the product's own section for that sensor (the simulator's: sim.noise.*).
+_MOVED_NOISE = {"imu": "services.estimator.noise.imu", "gnss": "services.estimator.noise.gnss",
+                "correvit": "services.estimator.noise.correvit", "wheels": "services.estimator.noise.wheels",
+                "lidar": "services.lidar.noise"}
+_MOVED_CLOCKS = {"ouster_offset_s": "services.lidar.clock.offset_s",
+                 "ouster_drift_ppm": "services.lidar.clock.drift_ppm",
+                 "ouster_ref_gps_s": "services.lidar.clock.ref_gps_s"}
 _POSITIVE = ("vehicle.mass_kg", "vehicle.yaw_inertia_kgm2", "vehicle.wheelbase_m", "vehicle.wheel_radius_m",
              "vehicle.track_front_m", "vehicle.track_rear_m")
 
@@ -126,6 +138,7 @@ class CarConfig:
 
     # --- validation -----------------------------------------------------------------------------------------
     def _validate(self) -> None:
+        _reject_moved_sections(self.data)
         for key, typ in _SPEC.items():
             self.get(key, typ)
         for key in _POSITIVE:
@@ -138,8 +151,10 @@ class CarConfig:
         for key, value in _walk(self.data):
             if isinstance(value, float) and not math.isfinite(value):
                 raise ConfigError(key, "not a finite number")
-        if self.get("noise.gnss.profile") not in ("rtk", "sbas", "standalone"):
-            raise ConfigError("noise.gnss.profile", "expected rtk, sbas or standalone")
+        for side in (SIM_NOISE, ESTIMATOR_NOISE):  # each side names the profile it models / assumes
+            key = f"{side}.gnss.profile"
+            if self.get(key, str, "rtk") not in GNSS_PROFILES:
+                raise ConfigError(key, f"expected {', '.join(GNSS_PROFILES[:-1])} or {GNSS_PROFILES[-1]}")
         for bus, cfg in self.section("interfaces.can").items():
             for k in ("interface", "channel", "dbc"):
                 self.get(f"interfaces.can.{bus}.{k}", str)
@@ -147,6 +162,9 @@ class CarConfig:
         for ep in self.get("zenoh.connect"):
             if not isinstance(ep, str) or "/" not in ep:
                 raise ConfigError("zenoh.connect", f"bad endpoint {ep!r}, expected like tcp/127.0.0.1:7447")
+        if self.get("runtime.clock", str, "wall") not in ("wall", "sim"):  # services/runtime/clock.py
+            raise ConfigError("runtime.clock", f"expected wall or sim, got {self.get('runtime.clock')!r}")
+        self.get("runtime.clock_file", str, "")
 
     def _cad_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         xyz = self.vector(f"mounting.{name}.cad_xyz", 3)
@@ -158,6 +176,30 @@ class CarConfig:
         # A sensor with zero CAD rotation is mounted looking forward (body axes); CAD rotations rotate it.
         rot = CAD_TO_BODY @ rot_cad @ CAD_TO_BODY.T
         return Mounting(name, self.cad_to_body(xyz), rot)
+
+
+def _reject_moved_sections(data: dict[str, Any]) -> None:
+    """Top-level [noise] and [clocks] are gone: name the first key found and where it lives now."""
+    for section in ("noise", "clocks"):
+        if section not in data:
+            continue
+        v = data[section]
+        key = next((k for k, _ in _walk(v, f"{section}.")), section) if isinstance(v, dict) else section
+        rest = key.partition(".")[2]  # e.g. "gnss.profile" of noise.gnss.profile
+        if section == "noise":
+            sub = rest.partition(".")[0]
+            where = (f"the simulator's truth is now {SIM_NOISE}.{rest}" if rest
+                     else f"the simulator's truth is [{SIM_NOISE}.*]")
+            if sub in _MOVED_NOISE:
+                where += f"; the product's own figures for that sensor are in [{_MOVED_NOISE[sub]}]"
+            elif not rest:
+                where += f"; the product's own are in [{ESTIMATOR_NOISE}.*] and [services.lidar.noise]"
+        else:
+            where = (f"the simulator's device clock is now {SIM_CLOCKS}.{rest}" if rest
+                     else f"the simulator's device clocks are [{SIM_CLOCKS}]")
+            if rest in _MOVED_CLOCKS:
+                where += f"; the lidar's fixed clock mode reads its own {_MOVED_CLOCKS[rest]}"
+        raise ConfigError(key, f"the top-level [{section}] section is gone: {where}")
 
 
 def _is_num(x: Any) -> bool:

@@ -3,6 +3,12 @@
 Zenoh callbacks only enqueue (key, payload, receive time); one worker thread decodes, calls the core in arrival
 order, and publishes what it returns. Sources (hardware readers of driver services) run in their own threads
 and hand raw messages to the same queue, which are also published on their raw key.
+
+The node's clock (`services/runtime/clock.py`, the process's by default) sets the time base of the health
+rates: per wall second, or with the simulated-time clock per simulated second (`sim_time` = 1 in the health
+details, with the measured simulation rate; the counts are per wall second scaled by the simulated time that
+passed in the same window), so that a simulator running at half real time does not show half the rates.
+Latencies are wall time (the CPU's processing time).
 """
 
 from __future__ import annotations
@@ -12,12 +18,14 @@ import queue
 import signal
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 
 import zenoh
 
 from schemas import Message, SchemaError, decode, encode, keys
 from schemas.messages import Health
+from services.runtime import clock as runtime_clock
 from services.runtime.core import GapCounter, SeqStamper, ServiceCore
 from services.runtime.health import HealthPublisher, make_health
 from services.runtime.stats import LatencyWindow, RateMeter
@@ -40,8 +48,11 @@ class Node:
         name: str | None = None,
         health_period_s: float = 1.0,
         block: bool = False,
+        clock: runtime_clock.Clock | None = None,
     ) -> None:
         self.core = core
+        self.clock = clock or runtime_clock.current()
+        self._sim_hist: deque[tuple[int, int]] = deque(maxlen=8)  # (monotonic, clock) at health reports
         self.name = name or core.name
         self.session = session
         self.sources = list(sources)
@@ -87,8 +98,13 @@ class Node:
         except queue.Full:
             self.core.counts["dropped_queue_full"] += 1
 
-    def _emit_source(self, key: str, msg: Message) -> None:
-        """Called by source threads: publish the raw message and queue it for the core."""
+    def _emit_source(self, key: str, msg: Message, direct: bool = False) -> None:
+        """Called by source threads: publish the raw message and queue it for the core. `direct`: publish it
+        now, from the calling thread, and not to the core (the simulator's clock, which must leave before the
+        emissions of its instant that the source writes next)."""
+        if direct:
+            self.publish(key, msg)
+            return
         t = time.monotonic_ns()
         self._q.put((key, msg, t))
 
@@ -132,17 +148,33 @@ class Node:
         counts = dict(self.core.counts)
         counts["seq_gaps"] = self._gaps.gaps
         counts["seq_repeats"] = self._gaps.repeats
+        scale = self._rate_scale()
+        details = {**self.core.details(), **self.clock.details()}
+        if self.clock.name != "wall":
+            details["sim_time.real_time_factor"] = round(1.0 / scale, 4)  # simulated s per wall s, ~2 s
         return make_health(
             self.name,
             self._started,
-            in_rates=self._in.rates(),
-            out_rates=self._out.rates(),
+            in_rates={k: v * scale for k, v in self._in.rates().items()},
+            out_rates={k: v * scale for k, v in self._out.rates().items()},
             counts=counts,
             latency_p50_ms=p50,
             latency_p99_ms=p99,
             last_error=self.core.last_error[:1024],
-            details=self.core.details(),
+            details=details,
         )
+
+    def _rate_scale(self) -> float:
+        """Wall seconds per second of the node's clock over the rate window (1 for the wall clock)."""
+        if self.clock.name == "wall":
+            return 1.0
+        mono, now = time.monotonic_ns(), self.clock.now_ns()
+        hist = self._sim_hist
+        hist.append((mono, now))
+        window = self._in.window_ns
+        old = next(((m, c) for m, c in hist if m >= mono - window - window // 4), hist[0])
+        d_sim = now - old[1]
+        return (mono - old[0]) / d_sim if d_sim > 0 and old[1] > 0 else 1.0
 
     # --- lifecycle ------------------------------------------------------------------------------------------
     def start(self) -> None:

@@ -25,6 +25,7 @@ from schemas.messages import Health
 from services.runtime import zsession
 
 BACKOFF_S = (0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
+HOLD_MAX_S = 60.0  # hold_oneshot: start the one-shot children at the latest this long after the others
 STABLE_S = 30.0  # a child up this long has its backoff reset
 GRACE_S = 1.5
 
@@ -71,7 +72,11 @@ class Supervisor:
         oneshot: Sequence[tuple[str, list[str]]] = (),
         env: dict[str, str] | None = None,
         router_config: str | None = None,
+        hold_oneshot: bool = False,
     ) -> None:
+        """hold_oneshot: start the one-shot children (`fsd run`'s simulator) only once every other child but the
+        router has published its first health message (or after HOLD_MAX_S), so that a producer that starts
+        quickly does not run ahead of consumers still importing their libraries."""
         self.endpoint = endpoint
         self.env = dict(os.environ, **{zsession.ENV_CONNECT: endpoint, "PYTHONUNBUFFERED": "1"}, **(env or {}))
         if config_path:
@@ -94,6 +99,8 @@ class Supervisor:
         self.stop_event = threading.Event()
         self._session = None
         self._lock = threading.Lock()
+        self.hold_oneshot = hold_oneshot
+        self._t_start: float | None = None
 
     # --- processes ------------------------------------------------------------------------------------------
     def _spawn(self, c: Child) -> None:
@@ -110,9 +117,22 @@ class Supervisor:
             out.close()
         c.started_at = time.monotonic()
 
+    def _held(self, c: Child, now: float) -> bool:
+        """A one-shot child not started yet while hold_oneshot waits for the others' first health."""
+        if not (self.hold_oneshot and c.oneshot and c.started_at == 0.0):
+            return False
+        self._t_start = self._t_start if self._t_start is not None else now
+        with self._lock:
+            waiting = [o.name for o in self.children if not o.oneshot and o.name != "router" and o.health is None]
+        if waiting and now - self._t_start > HOLD_MAX_S:
+            print(f"[fsd up] starting {c.name} although {', '.join(waiting)} reported no health within "
+                  f"{HOLD_MAX_S:.0f} s", file=sys.stderr, flush=True)
+            return False
+        return bool(waiting)
+
     def _check(self, c: Child, now: float) -> None:
         if c.proc is None:
-            if now >= c.next_start:
+            if now >= c.next_start and not self._held(c, now):
                 self._spawn(c)
             return
         code = c.proc.poll()
@@ -211,8 +231,10 @@ class Supervisor:
         return bool(shots) and all(c.finished for c in shots)
 
     def run(self, show_table: bool = True, duration_s: float | None = None, table_period_s: float = 1.0,
-            status_hook: Callable[[Supervisor], str | None] | None = None, linger_s: float = 0.0) -> int:
-        """Supervise until SIGINT/SIGTERM, `duration_s`, or all one-shot children finished (+ `linger_s`)."""
+            status_hook: Callable[[Supervisor], str | None] | None = None, linger_s: float = 0.0,
+            poll_hook: Callable[[Supervisor], None] | None = None) -> int:
+        """Supervise until SIGINT/SIGTERM, `duration_s`, or all one-shot children finished (+ `linger_s`).
+        `status_hook` adds a line above each status table, `poll_hook` runs on every poll (10 Hz)."""
         from services.runtime.node import install_stop_signals
 
         install_stop_signals(self.stop_event)
@@ -224,6 +246,8 @@ class Supervisor:
         try:
             while not self.stop_event.wait(0.1):
                 self.poll()
+                if poll_hook:
+                    poll_hook(self)
                 now = time.monotonic()
                 if show_table and now >= next_table:
                     table = self.format_table(self.status())

@@ -7,7 +7,7 @@ One engine serves both modes:
   loopback hub, VN-300 pseudo-terminal, Ouster UDP) and the truth to Zenoh.
 
 Time: simulation time t (ns from 0) maps to the global base as `epoch_ns + t`. The DCU's receive clock (CAN and
-serial receive times) runs with its own offset and drift ([clocks] in the car config); the gateway and ins
+serial receive times) runs with its own offset and drift ([sim.clocks] in the car config); the gateway and ins
 services must recover the global base from GNSS time / PPS and the VN-300's GPS time.
 """
 
@@ -75,8 +75,8 @@ class SimEngine:
         self.faults = faults or FaultPlan([], seed)
         lat, lon, alt = config.get("sim.origin_lla_deg", list, list(DEFAULT_ORIGIN_DEG))
         self.origin = EnuFrame(math.radians(lat), math.radians(lon), alt)
-        self.dcu = DeviceClock(config.get("clocks.dcu_offset_s", float, 0.0), config.get("clocks.dcu_drift_ppm",
-                                                                                          float, 0.0))
+        self.dcu = DeviceClock(config.get("sim.clocks.dcu_offset_s", float, 0.0),
+                               config.get("sim.clocks.dcu_drift_ppm", float, 0.0))
         self.t_max_ns = int(t_max_s * NS_PER_S)
         self.truth_period_ns = round(NS_PER_S / TRUTH_RATE_HZ)
         self._next_truth = 0
@@ -103,7 +103,7 @@ class SimEngine:
             else:
                 from services.sim.lidar_sim import LidarSimConfig
 
-                ref = round(self.cfg.get("clocks.ouster_ref_gps_s", float, self.epoch_ns / NS_PER_S) * NS_PER_S)
+                ref = round(self.cfg.get("sim.clocks.ouster_ref_gps_s", float, self.epoch_ns / NS_PER_S) * NS_PER_S)
                 cfg = LidarSimConfig.from_car_config(self.cfg, clock_ref_ns=ref)
                 self.lidar = LidarSim(cfg, self.track.cones_xy, self.track.colours, self.seed)
 
@@ -272,11 +272,27 @@ class SimEngine:
         da = (a1 - a0 + math.pi) % (2 * math.pi) - math.pi
         return x0 + w * (x1 - x0), y0 + w * (y1 - y0), a0 + w * da
 
+    def _poses_at(self, t_global_ns: np.ndarray) -> np.ndarray:
+        """`_pose_at` for many times at once (the same floating-point operations, so the same poses)."""
+        t = np.asarray(t_global_ns, dtype=np.int64) - self.epoch_ns
+        ts = np.asarray(self._pose_t, dtype=np.int64)
+        vs = np.asarray(self._pose_v, dtype=float)
+        i = np.searchsorted(ts, t, side="left")
+        lo, hi = np.clip(i - 1, 0, len(ts) - 1), np.clip(i, 0, len(ts) - 1)
+        (x0, y0, a0), (x1, y1, a1) = vs[lo].T, vs[hi].T
+        span = ts[hi] - ts[lo]
+        w = np.divide(t - ts[lo], span, out=np.zeros(len(t)), where=span > 0)
+        da = np.remainder(a1 - a0 + math.pi, 2 * math.pi) - math.pi
+        out = np.stack([x0 + w * (x1 - x0), y0 + w * (y1 - y0), a0 + w * da], axis=1)
+        out[i <= 0] = vs[0]
+        out[i >= len(ts)] = vs[-1]
+        return out
+
     def _lidar_sweep(self, t0_ns: int, now_ns: int) -> list[Emission]:
         """A whole sweep, cast once its last column's pose is known, so its packets leave at the sweep's end
         (the real sensor streams them during the sweep; the lidar service stamps by the packets' own
         timestamps, so only latency differs)."""
-        packets = self.lidar.sweep(self.epoch_ns + t0_ns, self._pose_at)
+        packets = self.lidar.sweep(self.epoch_ns + t0_ns, self._pose_at, self._poses_at)
         return [Emission(self.epoch_ns + now_ns + i * 1000, "ouster_lidar", p) for i, p in enumerate(packets)]
 
 

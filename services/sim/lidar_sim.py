@@ -21,19 +21,20 @@ from typing import Protocol
 
 import numpy as np
 
-from services.lidar.ouster_meta import LIDAR_MODES, SensorInfo, nominal_sensor_info
-from services.lidar.ouster_packets import PacketFormat, encode_imu_packet, encode_lidar_packet
-from services.runtime.carconfig import CarConfig, load
+from services.lidar.ouster_meta import LIDAR_MODES, MetadataError, SensorInfo, nominal_sensor_info
+from services.lidar.ouster_packets import PacketFormat, encode_imu_packet, encode_lidar_packets
+from services.runtime.carconfig import CarConfig, ConfigError, load
 from services.sim.lidar_model import DetectionParams, Hits, RayGeometry, cast, detect, validate_colours
 
 NS_PER_S = 1_000_000_000
 IMU_RATE_HZ = 100.0
 GRAVITY = 9.80665
-DEFAULT_METADATA = (Path(__file__).resolve().parents[3] / "shared" / "data" / "ouster"
-                    / "2_1_2_os1-991913000010-64.json")
+METADATA_KEY = "sim.lidar_metadata"  # car config key: beam-table JSON, relative to the config file's folder
+NOMINAL = "nominal"  # that key's (or metadata_path's) value for the design beam tables of nominal_sensor_info
 LOOPBACK_NAMES = {"localhost": "127.0.0.1"}
 
 PoseAt = Callable[[int], tuple[float, float, float]]
+PosesAt = Callable[[np.ndarray], np.ndarray]  # vectorised PoseAt: int64 times (N,) -> (N, 3) poses
 
 
 class LidarSimError(ValueError):
@@ -65,25 +66,48 @@ class SensorClock:
         return self.ref_ns + np.rint((s - self.offset_ns - self.ref_ns).astype(np.float64) / rate).astype(np.int64)
 
 
-def sensor_info_for_mode(lidar_mode: str = "1024x10", metadata_path: str | Path | None = None) -> SensorInfo:
-    """The real OS1-64 beam tables (metadata_path, default the shared calibrated file; the design values of
-    `nominal_sensor_info` if that file is absent) in the requested lidar mode, LEGACY profile, all columns.
-    The pixel shifts of another width are the file's scaled by W / W_file (they only serve destaggering)."""
+def sensor_info_for_mode(lidar_mode: str, metadata_path: str | Path, key: str | None = None) -> SensorInfo:
+    """The OS1-64 beam tables of the metadata JSON `metadata_path` (the car config's `sim.lidar_metadata`,
+    deploy/ouster/ by default) in the requested lidar mode, LEGACY profile, all columns; `metadata_path` =
+    "nominal" gives the design values of `nominal_sensor_info` instead. The pixel shifts of another width are
+    the file's scaled by W / W_file (they only serve destaggering).
+
+    A missing, unreadable or invalid file raises an error naming it, and the config key `key` it came from
+    (then a ConfigError), never a fallback to the nominal tables."""
     if lidar_mode not in LIDAR_MODES:
         raise LidarSimError(f"lidar mode {lidar_mode!r} not supported by an OS1 (known: {', '.join(LIDAR_MODES)})")
-    path = Path(metadata_path) if metadata_path is not None else DEFAULT_METADATA
-    if metadata_path is None and not path.exists():
+    if str(metadata_path) == NOMINAL:
         return nominal_sensor_info(lidar_mode)
-    base = SensorInfo.from_json(path.read_text())
+    path = Path(metadata_path)
+    try:
+        base = SensorInfo.from_json(path.read_text())
+    except (OSError, UnicodeDecodeError, MetadataError) as e:
+        reason = (e.strerror if isinstance(e, OSError) else None) or e
+        problem = f"cannot read the LiDAR beam tables {path}: {reason}"
+        if key is not None:
+            raise ConfigError(key, problem) from e
+        raise LidarSimError(problem) from e
     w = int(lidar_mode.split("x")[0])
     shift = tuple(int(v) for v in np.rint(np.asarray(base.pixel_shift_by_row) * w / base.columns_per_frame))
     return replace(base, lidar_mode=lidar_mode, columns_per_frame=w, pixel_shift_by_row=shift,
                    column_window=(0, w - 1), udp_profile_lidar="LEGACY", columns_per_packet=16)
 
 
+def metadata_from_config(cfg: CarConfig) -> str | Path:
+    """The beam-table file named by `sim.lidar_metadata` (resolved against the config file's folder), or
+    "nominal"; the key is required."""
+    value = cfg.get(METADATA_KEY, str)
+    if value == NOMINAL:
+        return NOMINAL
+    if not value.strip():
+        raise ConfigError(METADATA_KEY, f'empty; give a metadata JSON path relative to the config file or "{NOMINAL}"')
+    return cfg.resolve_path(METADATA_KEY)
+
+
 @dataclass(frozen=True, eq=False)
 class LidarSimConfig:
-    """Everything the simulated sensor needs; `from_car_config` reads it from deploy/car.toml."""
+    """Everything the simulated sensor needs; `from_car_config` reads it from deploy/car.toml (the beam tables
+    from the file `sim.lidar_metadata` names, unless metadata_path is given)."""
 
     info: SensorInfo
     mount_xyz: np.ndarray  # sensor frame origin in body [m]
@@ -108,12 +132,16 @@ class LidarSimConfig:
         cfg = cfg or load()
         m = cfg.mounting("lidar")
         ground = float(cfg.cad_to_body([0.0, 0.0, cfg.get("vehicle.ground_cad_z", float)])[2])
-        det = DetectionParams(range_std_m=cfg.get("noise.lidar.range_std_m", float, 0.015),
-                              dropout=cfg.get("noise.lidar.dropout", float, 0.02))
-        clock = SensorClock(offset_ns=round(cfg.get("clocks.ouster_offset_s", float, 0.0) * NS_PER_S),
-                            drift_ppm=cfg.get("clocks.ouster_drift_ppm", float, 0.0), ref_ns=clock_ref_ns)
+        det = DetectionParams(range_std_m=cfg.get("sim.noise.lidar.range_std_m", float, 0.015),
+                              dropout=cfg.get("sim.noise.lidar.dropout", float, 0.02))
+        clock = SensorClock(offset_ns=round(cfg.get("sim.clocks.ouster_offset_s", float, 0.0) * NS_PER_S),
+                            drift_ppm=cfg.get("sim.clocks.ouster_drift_ppm", float, 0.0), ref_ns=clock_ref_ns)
         kwargs: dict = {"detection": det, "clock": clock, **overrides}
-        return cls(info=sensor_info_for_mode(lidar_mode, metadata_path), mount_xyz=m.xyz.copy(),
+        if metadata_path is None:
+            info = sensor_info_for_mode(lidar_mode, metadata_from_config(cfg), key=METADATA_KEY)
+        else:
+            info = sensor_info_for_mode(lidar_mode, metadata_path)
+        return cls(info=info, mount_xyz=m.xyz.copy(),
                    mount_rotation=m.rotation.copy(), ground_z=ground, **kwargs)
 
 
@@ -155,33 +183,33 @@ class LidarSim:
         """Global time (ns) of each measurement column of a sweep starting at t0_ns."""
         return int(t0_ns) + self._col_offsets
 
-    def column_poses(self, t0_ns: int, pose_at: PoseAt) -> np.ndarray:
+    def column_poses(self, t0_ns: int, pose_at: PoseAt, poses_at: PosesAt | None = None) -> np.ndarray:
+        """(W, 3) poses of the sweep's columns, from `poses_at` (all at once) if given, else from `pose_at`."""
         try:
-            poses = np.array([pose_at(int(t)) for t in self.column_times(t0_ns)], dtype=float)
+            if poses_at is not None:
+                poses = np.asarray(poses_at(self.column_times(t0_ns)), dtype=float)
+            else:
+                poses = np.array([pose_at(int(t)) for t in self.column_times(t0_ns)], dtype=float)
         except (TypeError, ValueError) as exc:
             raise LidarSimError(f"pose_at must return (x, y, yaw): {exc}") from None
         if poses.shape != (self.info.columns_per_frame, 3) or not np.all(np.isfinite(poses)):
             raise LidarSimError("pose_at must return three finite numbers (x, y, yaw)")
         return poses
 
-    def sweep(self, t0_ns: int, pose_at: PoseAt) -> list[bytes]:
-        """Cast, detect and encode one sweep; returns its packets in measurement-id order."""
+    def sweep(self, t0_ns: int, pose_at: PoseAt, poses_at: PosesAt | None = None) -> list[bytes]:
+        """Cast, detect and encode one sweep; returns its packets in measurement-id order. `poses_at`: the
+        same poses as `pose_at`, for all columns in one call (faster)."""
         times = self.column_times(t0_ns)
         stamps = self.config.clock.to_sensor(times)
-        hits = cast(self.geometry, self.column_poses(t0_ns, pose_at), self.cones_xy, self.colours,
+        hits = cast(self.geometry, self.column_poses(t0_ns, pose_at, poses_at), self.cones_xy, self.colours,
                     self.config.cull_m)
         self.last_hits = hits
         range_mm, refl, signal = detect(hits, self.config.detection, self._rng)
         near_ir = np.rint(refl * 0.5).astype(np.uint16)  # ambient light, proportional to the surface's albedo
-        c = self.info.columns_per_packet
-        mids = np.arange(self.info.columns_per_frame)
-        packets = []
-        for p in range(self.info.packets_per_frame):
-            sl = slice(p * c, (p + 1) * c)
-            packets.append(encode_lidar_packet(self.format, frame_id=self.frame_id, timestamps=stamps[sl],
-                                               measurement_ids=mids[sl], range_mm=range_mm[:, sl],
-                                               reflectivity=refl[:, sl], signal=signal[:, sl],
-                                               near_ir=near_ir[:, sl]))
+        n = self.info.packets_per_frame * self.info.columns_per_packet
+        packets = encode_lidar_packets(self.format, frame_id=self.frame_id, timestamps=stamps[:n],
+                                       measurement_ids=np.arange(n), range_mm=range_mm[:, :n],
+                                       reflectivity=refl[:, :n], signal=signal[:, :n], near_ir=near_ir[:, :n])
         self.frame_id = (self.frame_id + 1) & 0xFFFF
         return packets
 

@@ -19,14 +19,18 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 
-from schemas import Message
+from schemas import Header, Message, keys
+from schemas.messages import Clock
 from services.common.timebase import NS_PER_S, unix_to_gps_ns
+from services.runtime.clock import ClockFile
 from services.sim.engine import SimEngine
 
 log = logging.getLogger("fsd.sim")
 CAN_STAMPS = ("receive", "simulated")
+CLOCK_PERIOD_NS = 5_000_000  # fsd/clock every 5 ms of simulated time (the lidar IMU's 10 ms on every second tick)
 
 
 class LiveTransports:
@@ -97,17 +101,39 @@ class LiveTransports:
 
 
 class LiveSim:
-    """A node-shell Source: runs the engine in real time until the car is done, then sets `stop`."""
+    """A node-shell Source: runs the engine in real time until the car is done, then sets `stop`.
+
+    clock = "sim" (the simulated-time mode, [runtime] clock): before the emissions of each `clock_period_ns` of
+    simulated time it publishes `fsd/clock` (stamp = that instant), directly from this thread so that it leaves
+    before them; the services take their receive stamps from it, so a simulator that cannot keep real time on
+    a loaded machine changes no content. It still paces at `speed` where the CPU allows, but catches up at most
+    `CATCH_UP_NS` after a stall instead of racing through the backlog. clock = "wall": paced in real time, and
+    every lag shows in the services' receive stamps.
+    """
+
+    CATCH_UP_NS = 200_000_000
 
     def __init__(self, make_engine: Callable[[int], SimEngine], config, speed: float = 1.0,
-                 can_stamps: str = "receive") -> None:
+                 can_stamps: str = "receive", clock: str = "wall", clock_period_ns: int = CLOCK_PERIOD_NS,
+                 clock_file: str = "") -> None:
+        if clock not in ("wall", "sim"):
+            raise ValueError(f"clock must be wall or sim, got {clock!r}")
+        if not speed > 0 or clock_period_ns <= 0:
+            raise ValueError("speed and clock_period_ns must be positive")
         self.make_engine, self.config, self.speed, self.can_stamps = make_engine, config, speed, can_stamps
+        self.clock, self.clock_period_ns, self.clock_file = clock, int(clock_period_ns), clock_file
         self.engine: SimEngine | None = None
         self.transports: LiveTransports | None = None
+        self.lag_ns = 0
+        self.clock_ticks = 0
+        self._rate = _RateWindow()
 
-    def __call__(self, emit: Callable[[str, Message], None], stop: threading.Event) -> None:
+    def __call__(self, emit: Callable[..., None], stop: threading.Event) -> None:
         self.transports = transports = LiveTransports(self.config, self.can_stamps)
         simulated = transports.simulated_can_stamps
+        sim_time = self.clock == "sim"
+        period = self.clock_period_ns
+        clock_key = keys.CLOCK.key()
         # The run starts at the next whole second after the engine is built, so that the simulated devices' GPS
         # time is the host's GPS time (building the engine takes a fraction of a second).
         epoch = (unix_to_gps_ns(time.time_ns()) // NS_PER_S + 2) * NS_PER_S
@@ -115,26 +141,66 @@ class LiveSim:
         wait_ns = epoch - unix_to_gps_ns(time.time_ns())
         if wait_ns > 0:
             time.sleep(wait_ns / 1e9)
-        wall0 = time.monotonic_ns() - (unix_to_gps_ns(time.time_ns()) - epoch)
-        self.lag_ns = 0
+        real0 = time.monotonic_ns() - (unix_to_gps_ns(time.time_ns()) - epoch)  # real time of simulated epoch
+        wall0 = real0  # the pacing anchor (moves with stalls in the simulated-time mode)
+        speed = self.speed
+        next_tick = epoch
+        write = transports.write
+        dcu = engine.dcu_receive_ns
+        # the same clock values for this machine's services, ahead of the data (services/runtime/clock.py)
+        fast_path = ClockFile(self.clock_file) if sim_time and self.clock_file else None
+        # a sweep's packets leave together (1 us apart): one send loop for each such burst
+        burst: list[bytes] = []
+        lidar = transports.lidar
+
+        def flush() -> None:
+            lidar.send_lidar(burst)  # type: ignore[union-attr]
+            transports.counts["ouster"] += len(burst)
+            burst.clear()
+
         try:
             for e in engine.emissions():
                 if stop.is_set():
                     break
-                due = wall0 + (e.t_ns - epoch) / self.speed
-                delay = (due - time.monotonic_ns()) / 1e9
-                self.lag_ns = max(0, int(-delay * 1e9))  # > 0: behind real time, the machine is overloaded
-                if delay > 0.0005:
-                    time.sleep(delay)
+                t = e.t_ns
+                now = time.monotonic_ns()
+                behind = now - (wall0 + (t - epoch) / speed)  # > 0: behind the pace
+                self.lag_ns = max(0, int(now - (real0 + (t - epoch) / speed)))  # behind real time
+                if behind < -500_000:
+                    if burst:
+                        flush()
+                    time.sleep(-behind / 1e9)
+                elif sim_time and behind > self.CATCH_UP_NS:
+                    wall0 += int(behind) - self.CATCH_UP_NS
+                if sim_time and t >= next_tick:
+                    if burst:
+                        flush()
+                    tick = next_tick + (t - next_tick) // period * period
+                    next_tick = tick + period
+                    if fast_path is not None:
+                        fast_path.write(tick, time.monotonic_ns(), period)
+                    emit(clock_key, Clock(header=Header(tick), period_ns=period, speed=speed), direct=True)
+                    self.clock_ticks += 1
+                    self._rate.add(time.monotonic_ns(), tick)
+                channel = e.channel
+                if channel == "ouster_lidar" and lidar is not None:
+                    burst.append(e.payload)  # type: ignore[arg-type]
+                    continue
+                if burst:
+                    flush()
                 if isinstance(e.payload, Message):
-                    emit(e.channel, e.payload)
-                elif simulated and e.channel.startswith("can:"):
-                    transports.write(e.channel, e.payload, engine.dcu_receive_ns(e.t_ns) / NS_PER_S)
+                    emit(channel, e.payload)
+                elif simulated and channel.startswith("can:"):
+                    write(channel, e.payload, dcu(t) / NS_PER_S)
                 else:
-                    transports.write(e.channel, e.payload)
+                    write(channel, e.payload)
+            if burst:
+                flush()
             log.info("simulation finished: %s", self.transports.counts)
         finally:
             self.transports.close()
+            if fast_path is not None:
+                fast_path.close()
             stop.set()  # the run is over: the service exits 0, and `fsd run` ends
 
     def progress(self) -> dict[str, float]:
@@ -142,7 +208,31 @@ class LiveSim:
         if e is None:
             return {}
         sc = e.scenario
-        return {"sim_s": sc.t_ns / 1e9, "lap": float(sc.line.laps_done(sc.driver.s)), "done": float(sc.done),
-                "lag_ms": getattr(self, "lag_ns", 0) / 1e6,
-                **{f"sent.{k}": float(v) for k, v in (self.transports.counts if self.transports else {}).items()}}
+        out = {"sim_s": sc.t_ns / 1e9, "lap": float(sc.line.laps_done(sc.driver.s)), "done": float(sc.done),
+               "lag_ms": self.lag_ns / 1e6, "clock_sim": float(self.clock == "sim"),
+               **{f"sent.{k}": float(v) for k, v in (self.transports.counts if self.transports else {}).items()}}
+        rate = self._rate.rate()
+        if rate is not None:
+            out["real_time_factor"] = round(rate, 3)
+        return out
 
+
+class _RateWindow:
+    """Simulated seconds per wall second over the last ~2 s of clock ticks (thread-safe enough for health)."""
+
+    def __init__(self, window_ns: int = 2 * NS_PER_S) -> None:
+        self.window_ns = window_ns
+        self._q: deque[tuple[int, int]] = deque()
+
+    def add(self, wall_ns: int, sim_ns: int) -> None:
+        q = self._q
+        q.append((wall_ns, sim_ns))
+        while len(q) > 2 and q[0][0] < wall_ns - self.window_ns:
+            q.popleft()
+
+    def rate(self) -> float | None:
+        try:
+            (w0, s0), (w1, s1) = self._q[0], self._q[-1]
+        except IndexError:
+            return None
+        return (s1 - s0) / (w1 - w0) if w1 > w0 else None

@@ -2,15 +2,18 @@
 
 Pure and deterministic (one seeded numpy Generator per sensor). Values are physical, SI, in the project's
 frames (body FLU, enu); wire encoders (VN-300 packets, CAN frames) turn them into the devices' formats.
-Rates follow thesis table 3.2; noise follows [noise.*] of the car config (protocols.md section 6 defaults).
+Rates follow thesis table 3.2; noise follows [sim.noise.*] of the car config, the simulated car's truth
+(protocols.md section 6 defaults; the services keep their own assumptions, never these).
 
 Error models:
 - IMU: white noise (density * sqrt(rate)) plus a bias = initial offset + random walk (gyro and accel).
 - GNSS: per antenna white noise, plus a slowly varying error common to both antennas (first-order
   Gauss-Markov with time constant correlated_tau_s): the "slowly varying bias no on-board method can see".
-  Profiles rtk (cm), sbas, standalone: [noise.gnss] <profile>_std_m is the total 1-sigma per axis (what the
+  Profiles rtk (cm), sbas, standalone: [sim.noise.gnss] <profile>_std_m is the total 1-sigma per axis (what the
   receiver reports as pos_std), <profile>_correlated_std_m the shared part.
 - Dual-antenna heading: white noise heading_std_deg about the true baseline yaw.
+- What the receiver reports as its 1-sigma (pos_std, heading std): the true figure times reported_std_scale
+  (default 1).
 - INS solution (the VN-300's own filter): truth plus Gauss-Markov errors in position, velocity and yaw.
 - Correvit: speed error proportional to speed, angle error, at its mounting point and angle.
 - Wheel speeds, steering, brake pressure: white noise.
@@ -23,14 +26,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.runtime.carconfig import CarConfig
+from services.runtime.carconfig import CarConfig, ConfigError
 from services.sim.scenario import TruthSample
 
 G = 9.80665
 NS = 1_000_000_000
 
 RATES_HZ = {"imu": 800.0, "ins": 400.0, "correvit": 250.0, "wheels": 100.0, "steering": 100.0, "brakes": 100.0}
-GNSS_PROFILES = {  # fix type, satellites; the error sigmas come from [noise.gnss] <profile>_std_m (total) and
+GNSS_PROFILES = {  # fix type, satellites; the error sigmas come from [sim.noise.gnss] <profile>_std_m (total) and
     "rtk": (8, 18),  # <profile>_correlated_std_m (the share both antennas see)
     "sbas": (4, 14),
     "standalone": (3, 11),
@@ -87,7 +90,7 @@ class SensorSuite:
         names = ["imu", "gnss", "heading", "ins", "correvit", "wheels", "steering", "brakes"]
         self.rng = {n: np.random.default_rng(s) for n, s in zip(names, root.spawn(len(names)), strict=True)}
         self.rates = dict(RATES_HZ)
-        self.rates["gnss"] = gnss_rate_hz or config.get("noise.gnss.rate_hz", float, 10.0)
+        self.rates["gnss"] = gnss_rate_hz or config.get("sim.noise.gnss.rate_hz", float, 10.0)
         self.next_ns = {k: 0 for k in self.rates}
         self.period_ns = {k: round(NS / r) for k, r in self.rates.items()}
         self.prev: TruthSample | None = None
@@ -95,34 +98,41 @@ class SensorSuite:
         # IMU
         n = config.get
         imu_rate = self.rates["imu"]
-        self.gyro_sigma = math.radians(n("noise.imu.gyro_density_dps_rthz", float)) * math.sqrt(imu_rate)
-        self.accel_sigma = n("noise.imu.accel_density_mg_rthz", float) * 1e-3 * G * math.sqrt(imu_rate)
+        self.gyro_sigma = math.radians(n("sim.noise.imu.gyro_density_dps_rthz", float)) * math.sqrt(imu_rate)
+        self.accel_sigma = n("sim.noise.imu.accel_density_mg_rthz", float) * 1e-3 * G * math.sqrt(imu_rate)
         r = self.rng["imu"]
-        self.gyro_bias = r.normal(0, math.radians(n("noise.imu.gyro_bias_dph", float)) / 3600.0, 3)
-        self.accel_bias = r.normal(0, n("noise.imu.accel_bias_mg", float) * 1e-3 * G, 3)
-        self.gyro_walk = math.radians(n("noise.imu.gyro_bias_walk_dps_rthz", float))
-        self.accel_walk = n("noise.imu.accel_bias_walk_mps2_rthz", float)
-        self.mag_sigma = n("noise.imu.mag_std_gauss", float) * 1e-4
+        self.gyro_bias = r.normal(0, math.radians(n("sim.noise.imu.gyro_bias_dph", float)) / 3600.0, 3)
+        self.accel_bias = r.normal(0, n("sim.noise.imu.accel_bias_mg", float) * 1e-3 * G, 3)
+        self.gyro_walk = math.radians(n("sim.noise.imu.gyro_bias_walk_dps_rthz", float))
+        self.accel_walk = n("sim.noise.imu.accel_bias_walk_mps2_rthz", float)
+        self.mag_sigma = n("sim.noise.imu.mag_std_gauss", float) * 1e-4
         # GNSS
-        profile = n("noise.gnss.profile", str)
+        profile = n("sim.noise.gnss.profile", str)
         self.fix_type, self.num_sats = GNSS_PROFILES[profile]
-        total = n(f"noise.gnss.{profile}_std_m", float)
-        corr = min(total, n(f"noise.gnss.{profile}_correlated_std_m", float, 0.0))
+        total = n(f"sim.noise.gnss.{profile}_std_m", float)
+        corr = min(total, n(f"sim.noise.gnss.{profile}_correlated_std_m", float, 0.0))
         white = math.sqrt(total * total - corr * corr)
         self.gnss_white = white
-        self.gnss_common = GaussMarkov(self.rng["gnss"], corr, n("noise.gnss.correlated_tau_s", float), 3)
+        self.gnss_common = GaussMarkov(self.rng["gnss"], corr, n("sim.noise.gnss.correlated_tau_s", float), 3)
         self.gnss_std = total
-        self.heading_sigma = math.radians(n("noise.gnss.heading_std_deg", float))
+        self.heading_sigma = math.radians(n("sim.noise.gnss.heading_std_deg", float))
+        # what the receiver reports (pos_std, heading std) over its true sigma: 1 = honest; else a receiver whose
+        # own error estimate is off (a model-mismatch study keeps the report at the filter's assumption)
+        report = n("sim.noise.gnss.reported_std_scale", float, 1.0)
+        if not report > 0:
+            raise ConfigError("sim.noise.gnss.reported_std_scale", "must be positive")
+        self.gnss_std_reported = total * report
+        self.heading_std_reported = self.heading_sigma * report
         # INS solution of the device
         ri = self.rng["ins"]
         self.ins_pos = GaussMarkov(ri, max(0.05, corr), 30.0, 2)
         self.ins_vel = GaussMarkov(ri, 0.03, 5.0, 2)
         self.ins_yaw = GaussMarkov(ri, math.radians(0.2), 20.0, 1)
-        self.speed_rel = n("noise.correvit.speed_rel", float)
-        self.corr_angle_sigma = math.radians(n("noise.correvit.angle_std_deg", float))
-        self.wheel_sigma = n("noise.wheels.omega_std_radps", float)
-        self.steer_sigma = math.radians(n("noise.steering.angle_std_deg", float))
-        self.brake_sigma = n("noise.brakes.pressure_std_pa", float)
+        self.speed_rel = n("sim.noise.correvit.speed_rel", float)
+        self.corr_angle_sigma = math.radians(n("sim.noise.correvit.angle_std_deg", float))
+        self.wheel_sigma = n("sim.noise.wheels.omega_std_radps", float)
+        self.steer_sigma = math.radians(n("sim.noise.steering.angle_std_deg", float))
+        self.brake_sigma = n("sim.noise.brakes.pressure_std_pa", float)
         # Earth magnetic field at a mid-European site, enu [T]
         self.mag_enu = np.array([0.0, 2.0e-5, -4.4e-5])
 
@@ -152,14 +162,14 @@ class SensorSuite:
         v_body = np.array([t["vx"] - t["yaw_rate"] * m.xyz[1], t["vy"] + t["yaw_rate"] * m.xyz[0]])
         v_enu = _rot(t["yaw"]) @ v_body
         vel_ned = np.array([v_enu[1], v_enu[0], 0.0]) + r.normal(0, 0.02, 3)
-        return {"enu": p, "vel_ned": vel_ned, "pos_std": np.full(3, self.gnss_std),
+        return {"enu": p, "vel_ned": vel_ned, "pos_std": np.full(3, self.gnss_std_reported),
                 "fix": self.fix_type, "num_sats": self.num_sats}
 
     def _heading(self, t: dict[str, float]) -> dict:
         base = self.m["gnss2"].xyz[:2] - self.m["gnss1"].xyz[:2]
         baseline_yaw = math.atan2(base[1], base[0])
         h = t["yaw"] + baseline_yaw + self.rng["heading"].normal(0, self.heading_sigma)
-        return {"heading": (h + math.pi) % (2 * math.pi) - math.pi, "std": self.heading_sigma}
+        return {"heading": (h + math.pi) % (2 * math.pi) - math.pi, "std": self.heading_std_reported}
 
     def _ins(self, t: dict[str, float], dt: float) -> dict:
         pos = np.array([t["x"], t["y"]]) + self.ins_pos.step(dt)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from services.runtime.carconfig import CarConfig
+from services.runtime.clock import file_from_config, mode_from_config
 from services.runtime.core import ServiceCore
 from services.runtime.node import Source
 from services.sim.faults import FaultPlan
@@ -35,10 +36,12 @@ def build(config: CarConfig) -> tuple[ServiceCore, Sequence[Source]]:
     faults = config.get("sim.faults", list, [])
     speed = config.get("sim.speed", float, 1.0)
     can_stamps = config.get("sim.can_stamps", str, "receive")
+    clock = mode_from_config(config)  # "sim": publish fsd/clock, the services' time base
+    clock_file = file_from_config(config)  # and this machine's fast path of it
 
     def make_engine(epoch_ns: int) -> SimEngine:
         return SimEngine(config, load_track(track_spec, laps), seed=seed, lidar=lidar,
                          faults=FaultPlan.parse(faults, seed), epoch_ns=epoch_ns)
 
-    live = LiveSim(make_engine, config, speed=speed, can_stamps=can_stamps)
+    live = LiveSim(make_engine, config, speed=speed, can_stamps=can_stamps, clock=clock, clock_file=clock_file)
     return SimCore(live), [live]

@@ -54,7 +54,9 @@ class SlamConfig:
     # output
     map_publish_every: int = 10           # scans between ConeMap messages
     state_buffer_s: float = 2.0
-    max_extrapolation_s: float = 0.1      # scan newer than the newest state by more: rejected
+    # time alignment (services/runtime/align.py): a scan waits for the state that covers its stamp
+    align_max_wait_s: float = 1.0         # ... at most this long (scan time); then rejected wait_expired
+    align_max_queue: int = 32             # ... with at most this many scans waiting
     map_file: str = ""                    # a saved map: localise against it from the start
 
     @classmethod

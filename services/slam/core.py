@@ -1,8 +1,11 @@
 """The SLAM core: estimator states + cone detections in, cone map + corrected pose out.
 
-Inputs: fsd/state (VehicleState, buffered a couple of seconds) and fsd/perception/cones (Cones in body at the
-scan stamp). Each scan is a keyframe (except at standstill); its pose in the estimator's frame is interpolated
-from the buffered states, and the relative pose between consecutive keyframe states is the odometry.
+Inputs: fsd/state (VehicleState, buffered a couple of seconds in the common PoseBuffer) and
+fsd/perception/cones (Cones in body at the scan stamp). A scan waits (services/runtime/align.py, bounded) until
+a state at or after its stamp has arrived, so a state that is late is waited for, never extrapolated; the same
+input gives the same output live and offline. Each scan is a keyframe (except at standstill); its pose in the
+estimator's frame is interpolated from the buffered states, and the relative pose between consecutive keyframe
+states is the odometry.
 
 Odometry noise (an approximation, see `odometry_noise`): the EKF's marginal covariances of two states are
 strongly correlated, so the covariance of their relative pose cannot be recovered from them. The relative
@@ -23,16 +26,17 @@ at the freeze).
 
 from __future__ import annotations
 
-import bisect
 from collections.abc import Sequence
 
 import numpy as np
 
 from schemas import Header, Message, keys
 from schemas.messages import ConeMap, Cones, Pose2D, VehicleState
+from services.common.posebuffer import PoseBuffer
+from services.runtime.align import AlignParams, Batch, StampAligner
 from services.runtime.core import Output, ServiceCore
 from services.slam.config import SlamConfig
-from services.slam.geometry import between, compose, interpolate_pose
+from services.slam.geometry import between, compose
 from services.slam.localisation import Localiser
 from services.slam.mapping import Mapper, Scan
 
@@ -49,47 +53,6 @@ def odometry_noise(cfg: SlamConfig, delta: np.ndarray, dt_s: float, state_cov: n
     if np.all(np.isfinite(cv)):
         q = q + dt_s * dt_s * 0.5 * (cv + cv.T)
     return q
-
-
-class StateBuffer:
-    """Recent estimator states by stamp; pose at any stamp inside (interpolated) or just after (extrapolated)."""
-
-    def __init__(self, keep_s: float, max_extrapolation_s: float) -> None:
-        self.keep_ns = int(keep_s * 1e9)
-        self.max_extra_ns = int(max_extrapolation_s * 1e9)
-        self.stamps: list[int] = []
-        self.states: list[np.ndarray] = []
-        self.covs: list[np.ndarray] = []
-
-    def add(self, stamp: int, x: np.ndarray, cov: np.ndarray) -> bool:
-        if self.stamps and stamp <= self.stamps[-1]:
-            return False
-        self.stamps.append(stamp)
-        self.states.append(np.asarray(x, float))
-        self.covs.append(np.asarray(cov, float))
-        cut = bisect.bisect_left(self.stamps, stamp - self.keep_ns)
-        if cut > 0:
-            del self.stamps[:cut], self.states[:cut], self.covs[:cut]
-        return True
-
-    def at(self, stamp: int) -> tuple[np.ndarray, np.ndarray] | None:
-        """(pose (3,), cov (6, 6)) at `stamp`, or None when the buffer does not cover it."""
-        if not self.stamps or stamp < self.stamps[0]:
-            return None
-        i = bisect.bisect_left(self.stamps, stamp)
-        if i == len(self.stamps):
-            dt_ns = stamp - self.stamps[-1]
-            if dt_ns > self.max_extra_ns:
-                return None
-            x = self.states[-1]
-            dt = dt_ns * 1e-9
-            d = np.array([x[3] * dt, x[4] * dt, x[5] * dt])
-            return compose(x[:3], d), self.covs[-1]
-        if self.stamps[i] == stamp:
-            return self.states[i][:3].copy(), self.covs[i]
-        t0, t1 = self.stamps[i - 1], self.stamps[i]
-        f = (stamp - t0) / (t1 - t0)
-        return interpolate_pose(self.states[i - 1][:3], self.states[i][:3], f), self.covs[i]
 
 
 def scan_from(msg: Cones, max_range_m: float) -> Scan:
@@ -112,7 +75,9 @@ class SlamCore(ServiceCore):
     def __init__(self, cfg: SlamConfig | None = None, cone_map: ConeMap | None = None) -> None:
         super().__init__()
         self.cfg = cfg or SlamConfig()
-        self.states = StateBuffer(self.cfg.state_buffer_s, self.cfg.max_extrapolation_s)
+        self.states = PoseBuffer(self.cfg.state_buffer_s)
+        self.align: StampAligner[Scan] = StampAligner(AlignParams(self.cfg.align_max_wait_s,
+                                                                  self.cfg.align_max_queue))
         self.mapper: Mapper | None = None if cone_map is not None else Mapper(self.cfg)
         self.localiser: Localiser | None = Localiser(cone_map, self.cfg) if cone_map is not None else None
         self.frozen_map: ConeMap | None = cone_map
@@ -130,11 +95,14 @@ class SlamCore(ServiceCore):
     # --- inputs ---------------------------------------------------------------------------------------------
     def _on_state(self, key: str, msg: Message) -> Sequence[Output]:
         assert isinstance(msg, VehicleState)
-        if not (np.all(np.isfinite(msg.x[:3])) and np.all(np.isfinite(msg.cov[:3, :3]))):
+        x = msg.x
+        if not (np.all(np.isfinite(x[:6])) and np.all(np.isfinite(msg.cov[:3, :3]))):
             self.reject("state_not_finite")
-        elif not self.states.add(msg.header.stamp, msg.x, msg.cov):
+            return ()
+        if not self.states.add(msg.header.stamp, x[:3], x[3:6], extra=np.asarray(msg.cov, float)):
             self.reject("state_out_of_order", f"stamp {msg.header.stamp}")
-        return ()
+            return ()
+        return self._released(self.align.advance(msg.header.stamp))
 
     def _on_cones(self, key: str, msg: Message) -> Sequence[Output]:
         assert isinstance(msg, Cones)
@@ -144,10 +112,22 @@ class SlamCore(ServiceCore):
             self.reject("bad_cones", str(e))
             return ()
         self.counts["dropped_detections"] += len(msg.xy) - len(scan)
+        return self._released(self.align.offer(scan.stamp, scan))
+
+    def _released(self, batch: Batch[Scan]) -> list[Output]:
+        """Process the scans the aligner let through (in stamp order); count the ones it gave up on."""
+        for r in batch.rejected:
+            self.reject(r.reason, f"scan {r.stamp}: no estimator state at its stamp")
+        out: list[Output] = []
+        for _, scan in batch.ready:
+            out.extend(self._scan(scan))
+        return out
+
+    def _scan(self, scan: Scan) -> list[Output]:
         st = self.states.at(scan.stamp)
-        if st is None:
+        if st is None:  # before the first buffered state (start-up) or older than the buffer's horizon
             self.reject("no_state", f"no estimator state around scan stamp {scan.stamp}")
-            return ()
+            return []
         state_pose, state_cov = st
         self.scans += 1
         out: list[Output] = []
@@ -224,7 +204,8 @@ class SlamCore(ServiceCore):
         return m
 
     def details(self) -> dict[str, float]:
-        d = {"localising": float(self.localiser is not None), "scans": float(self.scans)}
+        d = {"localising": float(self.localiser is not None), "scans": float(self.scans),
+             "align.waiting": float(len(self.align)), "align.waited": float(self.align.waited)}
         if self.mapper is not None:
             d |= {"landmarks": float(self.mapper.graph.n_landmarks), "tentatives": float(len(self.mapper.tentatives)),
                   "loops": float(self.mapper.loops)}
@@ -233,10 +214,11 @@ class SlamCore(ServiceCore):
         return d
 
     def close(self) -> Sequence[Output]:
+        out = self._released(self.align.flush())
         if self._kf is None:
-            return ()
+            return out
         m = self.mapper.cone_map(with_cov=True, min_sightings=self.cfg.min_sightings) \
             if self.localiser is None and self.mapper is not None else self.current_map()
         m.header = Header(self._kf[0])
-        return [(keys.SLAM_MAP.key(), m)]
+        return [*out, (keys.SLAM_MAP.key(), m)]
 

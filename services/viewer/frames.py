@@ -1,58 +1,14 @@
-"""Geometry of the view: poses over time, body -> enu, covariance ellipses, the truth frame -> estimator enu."""
+"""Geometry of the view: body -> enu, covariance ellipses, the truth frame -> estimator enu (poses over time:
+services.common.posebuffer)."""
 
 from __future__ import annotations
 
 import math
-from collections import deque
 
 import numpy as np
 
+from services.common.angles import wrap
 from services.common.geodesy import EnuFrame
-
-
-def wrap(angle: float) -> float:
-    """Angle in [-pi, pi)."""
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
-
-
-class PoseBuffer:
-    """The last poses (x, y, theta) by stamp, to look up the pose at a scan's stamp (linear interpolation)."""
-
-    def __init__(self, horizon_ns: int = 3_000_000_000, max_len: int = 4096) -> None:
-        self.horizon_ns = horizon_ns
-        self._buf: deque[tuple[int, float, float, float]] = deque(maxlen=max_len)
-
-    def add(self, stamp: int, x: float, y: float, theta: float) -> None:
-        if self._buf and stamp <= self._buf[-1][0]:
-            return  # out of order or repeated: the buffer stays sorted
-        self._buf.append((stamp, x, y, theta))
-        while self._buf and self._buf[0][0] < stamp - self.horizon_ns:
-            self._buf.popleft()
-
-    @property
-    def newest(self) -> int | None:
-        return self._buf[-1][0] if self._buf else None
-
-    def at(self, stamp: int) -> tuple[float, float, float] | None:
-        """The pose at stamp, or None when stamp lies outside the buffered span."""
-        b = self._buf
-        if not b or stamp < b[0][0] or stamp > b[-1][0]:
-            return None
-        lo, hi = 0, len(b) - 1
-        while hi - lo > 1:  # deque indexing is O(1) at the ends, O(n) in the middle; n is small
-            mid = (lo + hi) // 2
-            if b[mid][0] <= stamp:
-                lo = mid
-            else:
-                hi = mid
-        t0, x0, y0, a0 = b[lo]
-        t1, x1, y1, a1 = b[hi]
-        if stamp == t0:
-            return x0, y0, a0
-        if stamp == t1:
-            return x1, y1, a1
-        f = (stamp - t0) / (t1 - t0)
-        return x0 + f * (x1 - x0), y0 + f * (y1 - y0), wrap(a0 + f * wrap(a1 - a0))
 
 
 def body_to_enu(xy: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:

@@ -28,8 +28,11 @@ import rerun as rr
 from schemas import SchemaError, decode, keys
 from schemas import messages as m
 from schemas.enums import ConeColour, StateFlags
+from services.common.angles import wrap
+from services.common.posebuffer import PoseBuffer
 from services.common.timebase import unix_to_gps_ns
-from services.viewer.frames import PoseBuffer, TruthAlignment, body_to_enu, ellipse, wrap
+from services.runtime.align import AlignParams, Batch, StampAligner
+from services.viewer.frames import TruthAlignment, body_to_enu, ellipse
 
 CONE_RGB: dict[int, tuple[int, int, int]] = {
     ConeColour.UNKNOWN: (150, 150, 150),
@@ -147,11 +150,14 @@ class Scene:
         self.stats = SceneStats()
         self.now: int | None = None  # newest data stamp (GPS ns)
         self._throttle = _Throttle()
-        self._poses = PoseBuffer()
-        self._truth_poses = PoseBuffer()
+        self._poses = PoseBuffer(horizon_s=3.0)
+        self._truth_poses = PoseBuffer(horizon_s=3.0)
         self._trail = _Trail(self.cfg.trail_spacing_m, self.cfg.trail_max_points)
         self._truth_trail = _Trail(self.cfg.trail_spacing_m, self.cfg.trail_max_points)
-        self._pending: deque[tuple[str, m.Message]] = deque(maxlen=self.cfg.pending_max)  # waiting for a pose
+        # body-frame data waiting for the state at its stamp (services/runtime/align.py; unordered: a late cone
+        # message is still shown)
+        self._pending: StampAligner[tuple[str, m.Message]] = StampAligner(
+            AlignParams(max_wait_s=2.0, max_queue=self.cfg.pending_max, ordered=False))
         self._truth_pending: deque[tuple[str, m.Message]] = deque(maxlen=self.cfg.pending_max * 8)
         self._enu_ref: tuple[float, float, float] | None = None
         self._truth_origin: tuple[float, float, float] | None = None
@@ -238,7 +244,8 @@ class Scene:
     def _on_state(self, _key: str, s: m.VehicleState) -> list[LogCall]:
         t = s.header.stamp
         px, py, th, vx, vy, r = (float(v) for v in s.x)
-        self._poses.add(t, px, py, th)
+        if math.isfinite(px) and math.isfinite(py) and math.isfinite(th):
+            self._poses.add(t, (px, py, th))
         out = self._flush_pending()
         self._trail.add(px, py)
         if self._trail.changed and self._throttle.due("trail", t, self.cfg.trail_hz):
@@ -266,29 +273,35 @@ class Scene:
             out.append(_scalar("/plots/slip_angle/estimate", math.atan2(vy, vx), t))
         truth = self._truth_poses.at(t)
         if truth is not None:
-            out.append(_scalar("/plots/error/position", math.hypot(px - truth[0], py - truth[1]), t))
-            out.append(_scalar("/plots/error/heading", wrap(th - truth[2]), t))
+            tx, ty, tth = truth.pose
+            out.append(_scalar("/plots/error/position", math.hypot(px - tx, py - ty), t))
+            out.append(_scalar("/plots/error/heading", wrap(th - tth), t))
         return out
 
     def _pose_or_wait(self, key: str, msg: m.Message) -> tuple[float, float, float] | None:
-        """The estimated pose at msg's stamp; a message newer than every state waits for the next state."""
+        """The estimated pose at msg's stamp; a message newer than every state waits for a state at its stamp."""
         t = msg.header.stamp
         newest = self._poses.newest
         if newest is None or t > newest:
-            if len(self._pending) == self._pending.maxlen:
-                self.stats.no_pose += 1
-            self._pending.append((key, msg))
+            self._count_lost(self._pending.offer(t, (key, msg)))
             return None
-        pose = self._poses.at(t)
-        if pose is None:
+        at = self._poses.at(t)
+        if at is None:
             self.stats.no_pose += 1
-        return pose
+            return None
+        return float(at.pose[0]), float(at.pose[1]), float(at.pose[2])
+
+    def _count_lost(self, batch: Batch[tuple[str, m.Message]]) -> None:
+        self.stats.no_pose += len(batch.rejected)
 
     def _flush_pending(self) -> list[LogCall]:
         newest = self._poses.newest
+        if newest is None:
+            return []
+        batch = self._pending.advance(newest)
+        self._count_lost(batch)
         out: list[LogCall] = []
-        while self._pending and newest is not None and self._pending[0][1].header.stamp <= newest:
-            key, msg = self._pending.popleft()
+        for _, (key, msg) in batch.ready:
             out += self._handlers[keys.stream_for(key).template](key, msg)  # type: ignore[union-attr]
         return out
 
@@ -401,7 +414,7 @@ class Scene:
         assert self._align is not None
         t = s.header.stamp
         x, y, th = self._align.pose(s.pose)
-        self._truth_poses.add(t, x, y, th)
+        self._truth_poses.add(t, (x, y, th))
         out: list[LogCall] = []
         self._truth_trail.add(x, y)
         if self._truth_trail.changed and self._throttle.due("truth_trail", t, self.cfg.trail_hz):

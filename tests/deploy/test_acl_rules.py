@@ -80,6 +80,7 @@ PUBLISHERS: dict[str, set[str]] = {
     keys.TRUTH_STATE.template: {"sim"},
     keys.TRUTH_CONES.template: {"sim"},
     keys.TRUTH_ORIGIN.template: {"sim"},
+    keys.CLOCK.template: {"sim"},
     keys.CAN_COMMAND.template: set(),  # no commanding service yet; never the laptop
 }
 

@@ -1,7 +1,8 @@
 """A simulated run as the estimator sees it, in memory: `fsd sim` (no LiDAR) -> the gateway and ins drivers
 (harness.drive) -> their typed messages, plus the simulator's truth and origin. Also usable from the command
 line for figures on longer runs: python -m tests.estimator.simrun --track trackdrive [--laps N] [--seed 0 1 2]
-[--fault ...]."""
+[--fault ...] [--set KEY=VALUE ...] (car-config overrides for the simulator and the estimator alike, e.g.
+--set sim.noise.gnss.profile=sbas --set services.estimator.noise.gnss.profile=sbas)."""
 
 from __future__ import annotations
 
@@ -55,21 +56,40 @@ def heading_bound(report: dict) -> float:
     return math.sqrt(var["estimator"] / var["smoother"])
 
 
+def parse_set(items: list[str]) -> dict[str, object]:
+    """--set KEY=VALUE pairs -> car-config overrides; VALUE is JSON where it parses (numbers, true, lists), else
+    a string."""
+    out: dict[str, object] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--set {item!r}: expected KEY=VALUE, e.g. sim.noise.gnss.profile=sbas")
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw
+    return out
+
+
 def main() -> None:
     from services.estimator.eval import evaluate, format_table, public
 
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--track", default="trackdrive")
     ap.add_argument("--laps", type=int)
     ap.add_argument("--seed", type=int, nargs="+", default=[0], help="one run per seed; with several, a summary")
     ap.add_argument("--fault", action="append", default=[])
     ap.add_argument("--json")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="car-config override (dotted key; repeatable), e.g. sim.noise.gnss.profile=sbas (the "
+                         "simulator's truth) or services.estimator.noise.gnss.profile=sbas (the filter's assumption)")
     a = ap.parse_args()
+    config = carconfig.load(overrides=parse_set(a.set))
     rows = []
     for seed in a.seed:
         t0 = time.monotonic()
-        run = simulate(a.track, a.laps, tuple(a.fault), seed)
-        rep = evaluate(run.records, keep_series=True)
+        run = simulate(a.track, a.laps, tuple(a.fault), seed, config=config)
+        rep = evaluate(run.records, config=config, keep_series=True)
         print(f"seed {seed}:")
         print(format_table(rep))
         est, sm = rep["estimator"], rep["baselines"]["smoother"]

@@ -272,22 +272,96 @@ def test_service_builds_from_car_config() -> None:
     assert over.timeouts_s["imu"] == 0.1 and over.timeouts_s["gnss1"] == 0.5
 
 
-def test_gnss_bias_settings_from_noise_gnss() -> None:
-    """The bias state's sigma and tau follow [noise.gnss] (the active profile), overridable per service."""
+def test_gnss_bias_settings_from_the_estimators_noise_gnss() -> None:
+    """The bias state's sigma and tau follow [services.estimator.noise.gnss] (the profile the car's receiver
+    runs), overridable per service."""
     conf = carconfig.load()
-    g = conf.data["noise"]["gnss"]
+    g = conf.data["services"]["estimator"]["noise"]["gnss"]
     sigma, tau = g[f"{g['profile']}_correlated_std_m"], g["correlated_tau_s"]  # as deploy/car.toml has them
     s = settings_from_config(conf)
     assert s.gnss_bias and s.gnss_bias_std_m == sigma and s.gnss_bias_tau_s == tau
     cfg = s.fusion_config()
     assert cfg.gnss_bias and cfg.noise.gnss_bias_sigma == sigma and cfg.noise.gnss_bias_tau_s == tau
-    sbas = settings_from_config(carconfig.load(overrides={"noise.gnss.profile": "sbas",
-                                                          "noise.gnss.correlated_tau_s": 30.0}))
+    sbas = settings_from_config(carconfig.load(overrides={"services.estimator.noise.gnss.profile": "sbas",
+                                                          "services.estimator.noise.gnss.correlated_tau_s": 30.0}))
     assert sbas.gnss_bias_std_m == 0.8 and sbas.gnss_bias_tau_s == 30.0
     own = settings_from_config(carconfig.load(overrides={"services.estimator.gnss_bias_std_m": 0.05}))
     assert own.gnss_bias_std_m == 0.05
     with pytest.raises(ConfigError, match="gnss_bias"):
         settings_from_config(carconfig.load(overrides={"services.estimator.gnss_bias_tau_s": 0.0}))
+
+
+# every figure of the simulator's truth, and of the estimator's assumption, that a reader could confuse
+SIM_NOISE = {"sim.noise.imu.gyro_density_dps_rthz": 0.01, "sim.noise.imu.gyro_bias_dph": 50.0,
+             "sim.noise.imu.gyro_bias_walk_dps_rthz": 0.005, "sim.noise.imu.accel_density_mg_rthz": 1.0,
+             "sim.noise.gnss.profile": "standalone", "sim.noise.gnss.rtk_correlated_std_m": 0.5,
+             "sim.noise.gnss.correlated_tau_s": 2.0, "sim.noise.gnss.heading_std_deg": 3.0,
+             "sim.noise.correvit.speed_rel": 0.02, "sim.noise.correvit.angle_std_deg": 2.0,
+             "sim.noise.wheels.omega_std_radps": 0.5, "sim.noise.lidar.range_std_m": 0.2,
+             "sim.clocks.ouster_offset_s": 1.0, "sim.clocks.ouster_drift_ppm": 5.0}
+EST_NOISE = {"services.estimator.noise.imu.gyro_density_dps_rthz": 0.01,
+             "services.estimator.noise.imu.gyro_bias_dph": 50.0,
+             "services.estimator.noise.imu.gyro_bias_walk_dps_rthz": 0.005,
+             "services.estimator.noise.imu.accel_density_mg_rthz": 1.0,
+             "services.estimator.noise.gnss.profile": "standalone",
+             "services.estimator.noise.gnss.correlated_tau_s": 2.0,
+             "services.estimator.noise.gnss.heading_std_deg": 3.0,
+             "services.estimator.noise.correvit.speed_rel": 0.02,
+             "services.estimator.noise.correvit.angle_std_deg": 2.0,
+             "services.estimator.noise.wheels.omega_std_radps": 0.5}
+
+
+def test_estimator_settings_ignore_the_simulators_truth() -> None:
+    """[sim.noise.*] / [sim.clocks] are the simulator's; the filter's figures come from its own section only."""
+    base = settings_from_config(carconfig.load())
+    assert settings_from_config(carconfig.load(overrides=SIM_NOISE)) == base
+    own = settings_from_config(carconfig.load(overrides=EST_NOISE))
+    assert own.gyro_sigma == pytest.approx(math.radians(0.01) * math.sqrt(800))
+    assert own.initial.bg == pytest.approx(math.radians(50.0) / 3600)
+    assert own.q_bg == pytest.approx(math.radians(0.005) ** 2)
+    assert own.accel_density == pytest.approx(1e-3 * 9.80665)
+    assert own.gnss_bias_std_m == 2.0 and own.gnss_bias_tau_s == 2.0  # standalone's share, as the car runs
+    assert own.heading_std_floor_rad == pytest.approx(math.radians(1.5))
+    assert own.correvit_speed_rel == 0.02 and own.correvit_angle_std_rad == pytest.approx(math.radians(2.0))
+    assert own.wheel_std_radps == 0.5
+    # every noise-derived field moved, nothing else did
+    changed = {f.name for f in dataclasses.fields(base) if getattr(base, f.name) != getattr(own, f.name)}
+    assert changed == {"gyro_sigma", "initial", "q_bg", "accel_density", "gnss_bias_std_m", "gnss_bias_tau_s",
+                       "heading_std_floor_rad", "correvit_speed_rel", "correvit_angle_std_rad", "wheel_std_radps"}
+    with pytest.raises(ConfigError, match=r"services\.estimator\.noise\.imu\.accel_bias_mg: unknown key"):
+        settings_from_config(carconfig.load(overrides={"services.estimator.noise.imu.accel_bias_mg": 0.04}))
+    with pytest.raises(ConfigError, match=r"services\.estimator\.noise\.gnss\.profile: expected rtk"):
+        carconfig.load(overrides={"services.estimator.noise.gnss.profile": "ppp"})
+
+
+def test_simulator_noise_ignores_the_estimators_assumption() -> None:
+    """The simulated sensors (and the simulated OS1's range noise and clock) follow [sim.noise.*] and
+    [sim.clocks] only: the same bytes whatever the estimator's section says."""
+    from services.sim.engine import SimEngine, to_records
+    from services.sim.lidar_sim import LidarSimConfig
+    from services.sim.sensors import SensorSuite
+    from services.sim.track_builtin import builtin_track
+
+    def suite_figures(conf) -> dict:
+        s = SensorSuite(conf, seed=3)
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in vars(s).items()
+                if isinstance(v, float | int | str | np.ndarray) and k not in ("cfg",)}
+
+    base, est = carconfig.load(), carconfig.load(overrides={**EST_NOISE, "services.lidar.noise.range_std_m": 0.2,
+                                                          "services.lidar.clock.offset_s": 1.0})
+    assert suite_figures(est) == suite_figures(base)
+    lb, le = LidarSimConfig.from_car_config(base), LidarSimConfig.from_car_config(est)
+    assert le.detection == lb.detection and le.clock == lb.clock
+
+    def first_records(conf) -> list[bytes]:
+        tr = builtin_track("acceleration")
+        engine = SimEngine(conf, tr, seed=3, lidar=False, t_max_s=1.0)
+        return [r.payload for r in to_records(engine)]
+
+    assert first_records(est) == first_records(base)
+    sim = suite_figures(carconfig.load(overrides=SIM_NOISE))
+    assert sim["gyro_sigma"] == pytest.approx(math.radians(0.01) * math.sqrt(800))
+    assert sim["gnss_std"] == 2.5 and sim["heading_sigma"] == pytest.approx(math.radians(3.0))
 
 
 def test_gnss_r_is_what_the_bias_leaves_of_the_reported_std(short) -> None:
@@ -319,3 +393,20 @@ def test_invalid_gnss_std_takes_the_validating_path(short) -> None:
     assert len(out) == len(states)
     for a, b in zip(states, out, strict=True):
         np.testing.assert_array_equal(a.x, b.x)
+
+
+def test_mismatch_scales_the_simulator_from_the_filters_figures() -> None:
+    """tests/estimator/mismatch.py: the simulator's IMU, GNSS and Correvit noise at k times the filter's, the
+    receiver still reporting the filter's figure; the filter's own settings untouched."""
+    from tests.estimator.mismatch import mismatch_overrides
+
+    base = carconfig.load(overrides={"services.estimator.noise.imu.gyro_density_dps_rthz": 0.01})
+    over = mismatch_overrides(base, 2.0)
+    assert over["sim.noise.imu.gyro_density_dps_rthz"] == 0.02  # from the filter's figure, not the simulator's
+    assert over["sim.noise.imu.accel_bias_mg"] == 2 * base.get("sim.noise.imu.accel_bias_mg")  # the filter has none
+    assert over["sim.noise.gnss.rtk_correlated_std_m"] == 0.02 and over["sim.noise.gnss.heading_std_deg"] == 0.6
+    assert over["sim.noise.correvit.speed_rel"] == 0.004 and over["sim.noise.gnss.reported_std_scale"] == 0.5
+    assert mismatch_overrides(base, 2.0, honest_receiver=True)["sim.noise.gnss.reported_std_scale"] == 1.0
+    assert all(k.startswith("sim.noise.") for k in over)
+    mixed = carconfig.load(overrides={"services.estimator.noise.imu.gyro_density_dps_rthz": 0.01, **over})
+    assert settings_from_config(mixed) == settings_from_config(base)

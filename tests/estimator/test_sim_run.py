@@ -2,11 +2,11 @@
 scale: 3 autocross laps (~81 s) with a clean stretch of 47 s, two 10 m GNSS jumps, a 10 s GNSS outage, and
 every message delivered up to 50 ms late.
 
-The GNSS bias's time constant is shortened to 2 s (in the simulator and, through [noise.gnss], the filter):
-with the default 30 s the clean stretch holds less than two independent draws of the common error, and its
-mean NEES would say more about those draws than about the filter. The full 10-lap trackdrive with the default
-noise is run by hand (`python -m tests.estimator.simrun`, figures in the estimator's report). ~80 s on 2
-cores (simulator and drivers included): slow.
+The GNSS bias's time constant is shortened to 2 s (in the simulator's [sim.noise.gnss] and in the filter's
+[services.estimator.noise.gnss]): with the default 30 s the clean stretch holds less than two independent draws
+of the common error, and its mean NEES would say more about those draws than about the filter. The full 10-lap
+trackdrive with the default noise is run by hand (`python -m tests.estimator.simrun`, figures in the
+estimator's report). ~80 s on 2 cores (simulator and drivers included): slow.
 """
 
 from __future__ import annotations
@@ -40,7 +40,8 @@ FAULTS = (f"jump:gnss1:{JUMP1}:10", f"jump:gnss:{JUMP2}:10", f"outage:gnss:{OUTA
 def _config() -> CarConfig:
     base = carconfig.load()
     data = copy.deepcopy(base.data)
-    data["noise"]["gnss"]["correlated_tau_s"] = 2.0
+    data["sim"]["noise"]["gnss"]["correlated_tau_s"] = 2.0  # the simulated receiver's truth
+    data["services"]["estimator"]["noise"]["gnss"]["correlated_tau_s"] = 2.0  # and the filter's assumption
     return CarConfig(data, base.path)
 
 

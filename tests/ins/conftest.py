@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 
-VECTORNAV_DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "vectornav"
+from tests.data_paths import VECTORNAV_DATA
 
 
 @pytest.fixture(scope="session")

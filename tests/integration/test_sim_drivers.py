@@ -83,7 +83,7 @@ def test_ins_streams_match_truth_and_rates(sim_records) -> None:
     t_imu = np.array([m.header.stamp for m in imu])
     ax_true = _interp(t_truth, np.array([s.accel[0] for s in truth]), t_imu)
     ax = np.array([m.accel[0] for m in imu])
-    sigma = config.get("noise.imu.accel_density_mg_rthz", float) * 1e-3 * 9.80665 * math.sqrt(800)
+    sigma = config.get("sim.noise.imu.accel_density_mg_rthz", float) * 1e-3 * 9.80665 * math.sqrt(800)
     err = ax - ax_true
     assert abs(np.std(err) / sigma - 1) < 0.15 and abs(np.mean(err)) < 0.02
     assert abs(np.mean([m.accel[2] for m in imu]) - 9.80665) < 0.01  # FRD -> FLU: +g up
@@ -105,7 +105,7 @@ def test_ins_streams_match_truth_and_rates(sim_records) -> None:
     t_h = np.array([m.header.stamp for m in heading])
     yaw_h = _interp(t_truth, np.unwrap([s.pose[2] for s in truth]), t_h)
     dh = np.angle(np.exp(1j * (np.array([m.heading for m in heading]) - yaw_h)))
-    assert np.std(dh) < 2 * math.radians(config.get("noise.gnss.heading_std_deg", float))
+    assert np.std(dh) < 2 * math.radians(config.get("sim.noise.gnss.heading_std_deg", float))
 
 
 def test_gateway_streams_match_truth_with_measurement_stamps(sim_records) -> None:
@@ -127,7 +127,7 @@ def test_gateway_streams_match_truth_with_measurement_stamps(sim_records) -> Non
     t_w = np.array([m.header.stamp for m in wheels])
     omega_true = np.stack([_interp(t_truth, np.array([s.wheel_omega[i] for s in truth]), t_w) for i in range(4)], 1)
     err = np.array([m.omega for m in wheels]) - omega_true
-    sigma = config.get("noise.wheels.omega_std_radps", float)
+    sigma = config.get("sim.noise.wheels.omega_std_radps", float)
     quant = 0.2 * 2 * math.pi / 60 / math.sqrt(12)
     assert np.std(err) < 1.3 * math.hypot(sigma, quant) + 0.02
     t_c = np.array([m.header.stamp for m in corr])
@@ -135,7 +135,7 @@ def test_gateway_streams_match_truth_with_measurement_stamps(sim_records) -> Non
     vx = _interp(t_truth, np.array([s.vel[0] - s.yaw_rate * m.xyz[1] for s in truth]), t_c)
     speed = np.array([c.speed for c in corr])
     rel = (speed - np.abs(vx))[vx > 2.0] / np.abs(vx[vx > 2.0])
-    assert np.std(rel) < 2 * config.get("noise.correvit.speed_rel", float) + 0.002
+    assert np.std(rel) < 2 * config.get("sim.noise.correvit.speed_rel", float) + 0.002
 
 
 def test_fsd_process_twice_gives_identical_bytes(tmp_path) -> None:

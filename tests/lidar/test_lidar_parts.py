@@ -11,11 +11,12 @@ import pytest
 from simdrive import simulate
 
 from schemas import keys
+from services.common.posebuffer import PoseBuffer
 from services.common.timebase import SIM_EPOCH_NS
 from services.lidar.calibrate import corrected_cad, detect_cones, estimate_correction, rigid_2d
 from services.lidar.cluster import ClusterParams, grid_clusters, kdtree_clusters
 from services.lidar.ground import GroundParams, bin_index, segment_ground
-from services.lidar.motion import PoseBuffer, column_motion, relative_pose
+from services.lidar.motion import column_motion, relative_pose
 from services.lidar.sources import UdpPacketSource
 from services.lidar.timing import ClockError, ClockMap, ClockParams
 from services.runtime.carconfig import load, rpy_matrix
@@ -45,12 +46,12 @@ def test_clock_map_follows_offset_and_drift_from_receive_times():
 
 
 def test_column_motion_moves_points_into_the_reference_body_frame():
-    buf = PoseBuffer()
+    buf = PoseBuffer(horizon_s=1.0, max_extrapolation_s=0.3)
     v, r = 10.0, 0.5
     for k in range(11):  # exact constant-twist arc every 10 ms
         t = k * 0.01
         th = r * t
-        buf.add(k * 10_000_000, v / r * np.sin(th), v / r * (1 - np.cos(th)), th, v, 0.0, r)
+        buf.add(k * 10_000_000, (v / r * np.sin(th), v / r * (1 - np.cos(th)), th), (v, 0.0, r))
     times = np.array([20_000_000, 60_000_000, 100_000_000, 130_000_000])  # the last one extrapolated
     poses = buf.poses(times)
     th = r * times / 1e9

@@ -105,9 +105,9 @@ def test_odometry_matches_true_relative_motion(cfg, autocross):
 
 
 def _parked(cones_xy, colours, seconds=0.3):
-    st = np.zeros((4, 7))
+    st = np.zeros((400, 7))  # standing still: a state every 10 ms (the simulator records every 5th)
     from services.common.timebase import SIM_EPOCH_NS
-    st[:, 0] = SIM_EPOCH_NS + np.arange(4) * 1e9
+    st[:, 0] = SIM_EPOCH_NS + np.arange(400) * 1e7
     return simulate("1024x10", seconds=seconds, start_s=1.0, seed=5, cones=(cones_xy, colours), states=st)
 
 

@@ -17,29 +17,10 @@ from services.pipeline import cli
 from services.pipeline.offline import SERVICES, PipelineError, complete, run_pipeline
 from services.pipeline.report import format_report, full_report, public
 from services.recorder.mcap_io import McapSink, Record
-from services.runtime import carconfig
-from services.sim.cli import load_track
-from services.sim.engine import SimEngine, to_records
+from tests.pipeline.conftest import SIM_S
 
-SIM_S = 9.0
 SLAM_KEYS = {keys.SLAM_POSE.key(), keys.SLAM_MAP.key()}
 LIDAR_KEYS = {keys.CONES.key(), keys.LIDAR_ODOMETRY.key(), keys.LIDAR_OBSTACLES.key(), keys.LIDAR_IMU.key()}
-
-
-@pytest.fixture(scope="module")
-def config():
-    return carconfig.load()
-
-
-@pytest.fixture(scope="module")
-def raw(config):
-    """9 s of autocross with LiDAR, as `fsd sim -o` records it: raw streams and truth only."""
-    return list(to_records(SimEngine(config, load_track("autocross"), seed=4, lidar=True, t_max_s=SIM_S)))
-
-
-@pytest.fixture(scope="module")
-def completion(raw, config):
-    return run_pipeline(raw, config)
 
 
 def _rate(recs, key: str) -> float:

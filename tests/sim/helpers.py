@@ -2,23 +2,14 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from services.sim.scenario import TruthSample, run_scenario
 from services.sim.track import Track
 from services.sim.vehicle import VehicleParams
+from tests.data_paths import TRACKS_DATA
 
-_ROOT = Path(__file__).resolve().parents[2]
-TRACKS = next(
-    (
-        p
-        for p in (_ROOT / "shared" / "data" / "tracks", _ROOT.parent / "shared" / "data" / "tracks")
-        if p.is_dir()
-    ),
-    _ROOT.parent / "shared" / "data" / "tracks",
-)
+TRACKS = TRACKS_DATA  # the FS track CSVs (tests/data/tracks)
 
 
 def drive(

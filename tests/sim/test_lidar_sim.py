@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import socket
+import tomllib
 from dataclasses import replace
 from pathlib import Path
 
@@ -15,15 +17,25 @@ import pytest
 
 from schemas.enums import ConeColour
 from services.bench.lidar_sim import main as bench_main
-from services.lidar.ouster_meta import SensorInfo
+from services.cli.main import main as cli_main
+from services.lidar.ouster_meta import SensorInfo, nominal_sensor_info
 from services.lidar.ouster_packets import PacketFormat, decode_imu_packet, decode_lidar_packet
 from services.lidar.ouster_scan import LidarScan, ScanAssembler
 from services.lidar.ouster_xyz import XyzLut
-from services.runtime.carconfig import load, rpy_matrix
+from services.runtime.carconfig import DEFAULT_PATH, ENV_OVERRIDES, CarConfig, ConfigError, load, rpy_matrix
 from services.sim.lidar_model import DetectionParams, LidarModelError
-from services.sim.lidar_sim import LidarSim, LidarSimConfig, LidarSimError, SensorClock, UdpPacketSender
+from services.sim.lidar_sim import (
+    METADATA_KEY,
+    NOMINAL,
+    LidarSim,
+    LidarSimConfig,
+    LidarSimError,
+    SensorClock,
+    UdpPacketSender,
+)
+from tests.data_paths import OUSTER_DATA
 
-META = Path(__file__).resolve().parents[3] / "shared" / "data" / "ouster" / "2_1_2_os1-991913000010-64.json"
+META = OUSTER_DATA / "2_1_2_os1-991913000010-64.json"
 CAR = load()
 MOUNT = CAR.mounting("lidar")
 GROUND_Z = float(CAR.cad_to_body([0, 0, CAR.get("vehicle.ground_cad_z", float)])[2])
@@ -129,6 +141,55 @@ def test_metadata_is_the_real_beam_table_in_the_chosen_mode() -> None:
         assert info.pixel_shift_by_row[0] == round(19 * w / 1024)
     with pytest.raises(LidarSimError):
         make_sim("2048x20")
+
+
+def test_beam_tables_come_from_the_car_config() -> None:
+    """deploy/car.toml names deploy/ouster/'s copy of the real tables (relative to the config file)."""
+    path = CAR.resolve_path(METADATA_KEY)
+    assert path == DEFAULT_PATH.parent / "ouster" / META.name and path.read_bytes() == META.read_bytes()
+    info = LidarSimConfig.from_car_config(CAR).info
+    assert list(info.beam_altitude_angles) == json.loads(META.read_text())["beam_intrinsics"]["beam_altitude_angles"]
+
+
+def test_missing_beam_table_file_is_an_error_naming_it_and_the_key(tmp_path: Path) -> None:
+    missing = tmp_path / "no_such_os1.json"
+    with pytest.raises(ConfigError, match=re.escape(str(missing))) as err:
+        LidarSimConfig.from_car_config(load(overrides={METADATA_KEY: str(missing)}))
+    assert err.value.key == METADATA_KEY and METADATA_KEY in str(err.value)
+    # the relative default resolves against the config file's own folder: a config copied without deploy/ouster/
+    car = tmp_path / "car.toml"
+    car.write_text(DEFAULT_PATH.read_text())
+    with pytest.raises(ConfigError, match=re.escape(str(tmp_path / "ouster" / META.name))):
+        LidarSim(load(car), LAYOUT, COLOURS)
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ConfigError, match=re.escape(str(bad))):
+        LidarSimConfig.from_car_config(load(overrides={METADATA_KEY: str(bad)}))
+    with pytest.raises(LidarSimError, match=re.escape(str(missing))):
+        LidarSimConfig.from_car_config(CAR, metadata_path=missing)  # an explicit path: same check, no key
+    data = tomllib.loads(DEFAULT_PATH.read_text())
+    del data["sim"]["lidar_metadata"]
+    with pytest.raises(ConfigError, match=r"sim\.lidar_metadata: missing"):
+        LidarSimConfig.from_car_config(CarConfig(data, DEFAULT_PATH))
+    with pytest.raises(ConfigError, match=r"sim\.lidar_metadata: empty"):
+        LidarSimConfig.from_car_config(load(overrides={METADATA_KEY: ""}))
+
+
+def test_cli_reports_a_missing_beam_table_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    missing = tmp_path / "gone.json"
+    monkeypatch.setenv(ENV_OVERRIDES, json.dumps({METADATA_KEY: str(missing)}))
+    assert cli_main(["sim", "--track", "acceleration", "-o", str(tmp_path / "x.mcap")]) == 2
+    msg = capsys.readouterr().err
+    assert METADATA_KEY in msg and str(missing) in msg
+
+
+def test_nominal_beam_tables_only_when_asked() -> None:
+    info = LidarSimConfig.from_car_config(load(overrides={METADATA_KEY: NOMINAL})).info
+    assert info.beam_altitude_angles == nominal_sensor_info().beam_altitude_angles
+    explicit = LidarSimConfig.from_car_config(CAR, metadata_path=NOMINAL).info
+    assert explicit.beam_altitude_angles == info.beam_altitude_angles and explicit.lidar_mode == info.lidar_mode
+    assert LidarSimConfig.from_car_config(CAR).info.beam_altitude_angles != info.beam_altitude_angles
 
 
 # --- geometry ------------------------------------------------------------------------------------------------
@@ -277,10 +338,10 @@ def test_timestamps_follow_the_configured_clock() -> None:
     np.testing.assert_allclose(clock.to_global(ts).astype(np.int64), t_col, atol=1)
     imu = decode_imu_packet(sim.imu_packet(t0, _Truth()))
     assert imu.sys_timestamp_ns == imu.accel_timestamp_ns == imu.gyro_timestamp_ns == expected[0]
-    # from the car config: [clocks] ouster_offset_s / ouster_drift_ppm
+    # from the car config: [sim.clocks] ouster_offset_s / ouster_drift_ppm (the simulator's truth)
     cfg = LidarSimConfig.from_car_config(CAR, metadata_path=META)
-    assert cfg.clock.offset_ns == round(CAR.get("clocks.ouster_offset_s", float) * 1e9)
-    assert cfg.clock.drift_ppm == CAR.get("clocks.ouster_drift_ppm", float)
+    assert cfg.clock.offset_ns == round(CAR.get("sim.clocks.ouster_offset_s", float) * 1e9)
+    assert cfg.clock.drift_ppm == CAR.get("sim.clocks.ouster_drift_ppm", float)
     with pytest.raises(LidarSimError):
         SensorClock(offset_ns=-5 * 10**9).to_sensor(10**9)
 

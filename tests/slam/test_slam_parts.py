@@ -11,7 +11,7 @@ from schemas import Header, keys
 from schemas.messages import Cones, VehicleState
 from services.slam.association import associate, mahalanobis2, match_to_map, predicted_measurements
 from services.slam.config import SlamConfig, SlamError
-from services.slam.core import SlamCore, StateBuffer, odometry_noise
+from services.slam.core import SlamCore, odometry_noise
 from services.slam.geometry import between, compose, rigid_fit, rot, to_body, to_world
 from services.slam.graph import bearing_range
 from services.slam.localisation import Localiser
@@ -97,19 +97,6 @@ def test_colour_vote_ignores_unknown_and_takes_majority():
     assert voted_colour(np.zeros(5)) == 0
 
 
-def test_state_buffer_interpolates_extrapolates_and_rejects():
-    buf = StateBuffer(keep_s=1.0, max_extrapolation_s=0.05)
-    cov = np.eye(6)
-    assert buf.add(0, np.array([0, 0, 0, 10.0, 0, 0]), cov)
-    assert buf.add(10_000_000, np.array([0.1, 0, 0.02, 10.0, 0, 2.0]), cov)
-    assert not buf.add(5_000_000, np.zeros(6), cov)  # out of order
-    p, _ = buf.at(4_000_000)
-    np.testing.assert_allclose(p, [0.04, 0.0, 0.008])
-    p, _ = buf.at(30_000_000)  # 20 ms after the newest: extrapolated with its velocity
-    np.testing.assert_allclose(p[2], 0.02 + 2.0 * 0.02)
-    assert buf.at(70_000_000) is None and buf.at(-1) is None
-
-
 def test_odometry_noise_grows_with_motion():
     cfg = SlamConfig()
     small = odometry_noise(cfg, np.array([0.1, 0, 0]), 0.1, np.zeros((6, 6)))
@@ -157,30 +144,62 @@ def test_localiser_corrects_a_wrong_prior_and_ignores_far_map_parts():
         Localiser(truth_map(lm[:2], col[:2]), cfg)
 
 
+def _state(stamp: int, x: float = 0.0, vx: float = 0.0) -> VehicleState:
+    return VehicleState(header=Header(stamp), x=np.array([x, 0, 0, vx, 0, 0.0]), cov=np.eye(6) * 0.01, flags=0,
+                        newest_age_ns=0, accel=np.zeros(2))
+
+
+def _cones(stamp: int, xy: list[list[float]], cov: np.ndarray | None = None) -> Cones:
+    n = len(xy)
+    return Cones(header=Header(stamp), xy=np.array(xy, float).reshape(n, 2),
+                 cov=np.tile(np.eye(2) * 0.01, (n, 1, 1)) if cov is None else cov,
+                 colour=np.ones(n, np.uint8), colour_confidence=np.full(n, 0.9, np.float32),
+                 points=np.full(n, 10, np.uint16))
+
+
 def test_core_rejects_bad_input_and_counts_it():
     core = SlamCore()
-    cones = Cones(header=Header(100), xy=np.array([[5.0, 1.0]]), cov=np.eye(2)[None] * 0.01,
-                  colour=np.array([1], np.uint8), colour_confidence=np.array([0.9], np.float32),
-                  points=np.array([10], np.uint16))
-    assert core.handle(keys.CONES.key(), cones) == ()
-    assert core.counts["rejected.no_state"] == 1
-    bad = Cones(header=Header(100), xy=np.array([[5.0, 1.0]]), cov=np.zeros((2, 2, 2)),
-                colour=np.array([1], np.uint8), colour_confidence=np.array([0.9], np.float32),
-                points=np.array([10], np.uint16))
-    assert core.handle(keys.CONES.key(), bad) == ()
+    assert not core.handle(keys.CONES.key(), _cones(100, [[5.0, 1.0]]))  # no state yet: the scan waits
+    assert len(core.align) == 1 and core.counts["rejected"] == 0
+    assert not core.handle(keys.CONES.key(), _cones(100, [[5.0, 1.0]], cov=np.zeros((2, 2, 2))))  # shapes disagree
     assert core.counts["rejected.bad_cones"] == 1
     nan_state = VehicleState(header=Header(50), x=np.full(6, np.nan), cov=np.eye(6), flags=0, newest_age_ns=0,
                              accel=np.zeros(2))
     core.handle(keys.STATE.key(), nan_state)
     assert core.counts["rejected.state_not_finite"] == 1
-    core.handle(keys.STATE.key(), VehicleState(header=Header(90), x=np.zeros(6), cov=np.eye(6) * 0.01, flags=0,
-                                               newest_age_ns=0, accel=np.zeros(2)))
-    degenerate = Cones(header=Header(100), xy=np.array([[5.0, 1.0], [np.nan, 0.0]]), cov=np.zeros((2, 2, 2)),
-                       colour=np.array([1, 1], np.uint8), colour_confidence=np.array([0.9, 0.9], np.float32),
-                       points=np.array([10, 10], np.uint16))
-    out = core.handle(keys.CONES.key(), degenerate)
+    assert not core.handle(keys.STATE.key(), _state(90))  # older than the scan: it still waits
+    degenerate = _cones(100, [[5.0, 1.0], [np.nan, 0.0]], cov=np.zeros((2, 2, 2)))
+    assert not core.handle(keys.CONES.key(), degenerate)
     assert core.counts["dropped_detections"] == 2
-    assert [k for k, _ in out] == [keys.SLAM_POSE.key()]
+    out = core.handle(keys.STATE.key(), _state(110))  # covers both waiting scans: released in order
+    assert [k for k, _ in out] == [keys.SLAM_POSE.key()] * 2
+    assert core.counts["rejected"] == 2 and len(core.align) == 0
+
+
+def test_core_waits_for_a_late_state_and_gives_the_same_pose_as_an_early_one():
+    """The scan's pose is the state interpolated at its stamp, whether the state came before or after it."""
+    poses = []
+    for state_first in (True, False):
+        core = SlamCore()
+        core.handle(keys.STATE.key(), _state(0, x=0.0, vx=10.0))
+        msgs = [(keys.STATE.key(), _state(200_000_000, x=2.0, vx=10.0)),
+                (keys.CONES.key(), _cones(150_000_000, [[5.0, 1.0], [6.0, -1.5]]))]
+        out = [o for k, msg in (msgs if state_first else msgs[::-1]) for o in core.handle(k, msg)]
+        assert [k for k, _ in out] == [keys.SLAM_POSE.key()]
+        poses.append(out[0][1].pose)
+    np.testing.assert_allclose(poses[0], [1.5, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_array_equal(poses[0], poses[1])
+
+
+def test_core_rejects_a_scan_whose_state_never_comes():
+    core = SlamCore(SlamConfig(align_max_wait_s=0.5))
+    core.handle(keys.STATE.key(), _state(0))
+    assert not core.handle(keys.CONES.key(), _cones(100_000_000, [[5.0, 1.0]]))
+    assert not core.handle(keys.CONES.key(), _cones(700_000_000, [[5.0, 1.0]]))  # 0.6 s later: expired
+    assert core.counts["rejected.wait_expired"] == 1 and len(core.align) == 1
+    out = core.close()  # end of input: the last one is given up too, the map still written
+    assert core.counts["rejected.end_of_input"] == 1
+    assert [k for k, _ in out] == []  # no scan was ever processed: nothing to write
 
 
 def test_config_table_validation():

@@ -7,28 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from services.viewer.frames import PoseBuffer, TruthAlignment, body_to_enu, ellipse, wrap
+from services.viewer.frames import TruthAlignment, body_to_enu, ellipse
 from tests.viewer.conftest import REF_OFFSET, TRUTH_LLA, enu_ref_frame, to_estimator
-
-
-def test_pose_buffer_interpolates_across_the_angle_wrap():
-    b = PoseBuffer()
-    b.add(1000, 0.0, 0.0, math.pi - 0.1)
-    b.add(2000, 2.0, 4.0, -math.pi + 0.1)  # +0.2 rad through pi, not -6.08 rad the long way
-    x, y, th = b.at(1500)
-    assert (x, y) == pytest.approx((1.0, 2.0))
-    assert abs(wrap(th - math.pi)) < 1e-12
-    assert b.at(999) is None and b.at(2001) is None
-    assert b.at(2000) == (2.0, 4.0, -math.pi + 0.1)
-
-
-def test_pose_buffer_ignores_out_of_order_and_forgets_beyond_its_horizon():
-    b = PoseBuffer(horizon_ns=10_000)
-    for t in range(0, 30_001, 1000):
-        b.add(t, float(t), 0.0, 0.0)
-    b.add(500, -1.0, 0.0, 0.0)
-    assert b.newest == 30_000
-    assert b.at(19_000) is None and b.at(20_500)[0] == pytest.approx(20_500.0)
 
 
 def test_body_to_enu_rotates_then_translates():

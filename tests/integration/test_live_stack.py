@@ -1,0 +1,79 @@
+"""The whole car live, as `fsd run` runs it: router, simulator, drivers, estimator, lidar, slam, recorder.
+
+One bounded run of the acceleration track (about 8 s simulated) through a Zenoh router on loopback, then its
+report: what the services published live, scored against the truth, beside the same recording re-processed
+offline from its raw keys. The checks are the live/replay contract: SLAM poses for >= 99 % of the scans, no
+scan given up for want of a state after start-up, live LiDAR cones as precise as offline, and every live figure
+within the tolerance of its offline twin.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+DEADLINE_S = 480  # the run (~8 s simulated; slower than real time on a loaded 2-core machine) plus its report
+# alignment rejections that mean a state came too late or never (services/runtime/align.py), and the old ones
+NO_STATE = ("rejected.wait_expired", "rejected.queue_full", "rejected.no_state", "motion_uncorrected")
+
+
+@pytest.fixture(scope="module")
+def live_run(tmp_path_factory) -> dict:
+    out = tmp_path_factory.mktemp("live")
+    cmd = [sys.executable, "-m", "services.cli.main", "run", "--track", "acceleration", "--seed", "0",
+           "--out-dir", str(out)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)
+    try:
+        text, _ = proc.communicate(timeout=DEADLINE_S)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGINT)
+        text, _ = proc.communicate(timeout=30)
+        pytest.fail(f"fsd run did not end within {DEADLINE_S} s:\n{text[-4000:]}")
+    runs = sorted(out.iterdir())
+    assert runs and (runs[-1] / "report.json").exists(), f"no report (exit {proc.returncode}):\n{text[-4000:]}"
+    report = json.loads((runs[-1] / "report.json").read_text())
+    return {"rc": proc.returncode, "text": text, "report": report,
+            "summary": json.loads((runs[-1] / "summary.json").read_text())}
+
+
+def test_the_run_finishes_and_no_service_failed(live_run):
+    rep = live_run["report"]
+    assert rep["failures"] == [], rep["failures"]
+    assert live_run["rc"] == 0, live_run["text"][-3000:]
+    assert "clock: simulated time" in live_run["text"]
+
+
+def test_slam_poses_every_scan_and_nothing_waits_in_vain(live_run):
+    live = live_run["report"]["live"]
+    assert live["slam"]["poses_per_scan"] >= 0.99
+    for service in ("lidar", "slam"):
+        problems = live["health"].get(service, {}).get("problems", {})
+        # start-up: the first scans can come before the first state (at most a few); none later
+        assert sum(problems.get(k, 0) for k in NO_STATE) <= 3, (service, problems)
+
+
+def test_live_lidar_cones_are_precise(live_run):
+    lidar = live_run["report"]["live"]["lidar"]
+    assert lidar["precision"] >= 0.99
+    assert lidar["position_error_m"]["median"] <= 0.03
+
+
+def test_live_figures_equal_the_offline_rerun(live_run):
+    comp = live_run["report"]["comparison"]
+    figs = comp["figures"]
+    # update times are measured differently live (receive -> publish) and offline (the core's handle)
+    worse = [n for n in comp["worse"] if not n.startswith("slam.update")]
+    assert worse == [], {n: figs[n] for n in worse}
+    for name in ("estimator.position_rmse_m", "lidar.precision", "lidar.position_error_median_m",
+                 "slam.poses_per_scan"):
+        f = figs[name]
+        assert f["live"] is not None and f["offline"] is not None, name
+        assert abs(f["rel_diff"]) <= comp["tolerance"], (name, f)
