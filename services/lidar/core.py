@@ -180,12 +180,7 @@ class LidarCore(ServiceCore):
         return self._released(self.align.offer(pending.t_ref, pending))
 
     def _released(self, batch: Batch[_Pending]) -> list[Output]:
-        for r in batch.rejected:
-            self.reject(r.reason, f"scan {r.stamp}: no state at its newest column")
-        out: list[Output] = []
-        for _, pending in batch.ready:
-            out.extend(self._process(pending))
-        return out
+        return batch.apply(self._process, self.reject, "scan without a state at its newest column")
 
     def _motion(self, times: np.ndarray, t_ref: int) -> ColumnMotion | None:
         if self.settings.motion == "none":

@@ -31,7 +31,8 @@ STATES_MIN = 0.95  # estimator: STATE messages, of output_rate_hz x the IMU's ti
 CONES_MIN = 0.95  # lidar: CONES messages, of the lidar scans (CONES) the offline re-run made
 SLAM_POSES_MIN = 0.99  # slam: poses, of the live CONES messages inside the live STATE span (those it can pose)
 NEES_TARGET = 6.0  # a consistent filter's mean NEES over 6 states
-# the live simulator this far behind real time: the raw VN-300 and Ouster records carry host receive stamps that
+# the live simulator this far behind real time on the wall clock (--clock wall; in simulated time the stamps are
+# the simulator's and lag changes nothing): the raw VN-300 and Ouster records carry host receive stamps that
 # far from the sensors' own times, and the re-run orders records by stamp (offline.py), so offline the lidar
 # sees its packets that much later than the states (past its pose buffer: motion_uncorrected)
 LAG_WARN_S = 1.0
@@ -113,7 +114,7 @@ def compare(live: dict, offline: dict, tolerance: float = TOLERANCE) -> dict:
                       "better": better if isinstance(better, str) else f"near {better:g}", "worse": worse}
     warnings = []
     lag = live.get("sim_lag_max_s")
-    if lag is not None and lag > LAG_WARN_S:
+    if lag is not None and lag > LAG_WARN_S and live.get("sim_clock") != "sim":
         off = offline.get("pipeline", {}).get("lidar", {}).get("counts", {}).get("motion_uncorrected", 0)
         why = (f"offline the lidar got its packets late against the states ({off} scans motion-uncorrected): "
                f"the offline LiDAR and SLAM figures are no fair reference" if off else
@@ -249,7 +250,11 @@ def _health_lines(health: dict, offline: dict) -> list[str]:
 def format_rerun(report: dict) -> str:
     """The live tables, what the offline re-run did, live vs offline per figure, health counts, failures."""
     live, offline = report["live"], report["offline"]
-    parts = ["== live: what the services published, scored as recorded ==", format_report(live, pipeline=False),
+    lag, clock = live.get("sim_lag_max_s"), live.get("sim_clock")
+    pace = ([f"(simulated-time clock: the simulator fell up to {lag:.1f} s behind real time; every receive "
+             "stamp is the simulator's time, so that changes no content)"] if clock == "sim" and lag else [])
+    parts = ["== live: what the services published, scored as recorded ==", *pace,
+             format_report(live, pipeline=False),
              "== offline: the same recording re-processed from fsd/raw/** and the truth ==",
              "\n".join(_offline_lines(offline)),
              "== live vs offline ==", format_comparison(report["comparison"]),

@@ -166,23 +166,32 @@ def live_report(records: Iterable[Record], config: CarConfig | None = None, plot
     comp = Completion(recs, {s: StageResult(s, False, LIVE_REASON) for s in SERVICES})
     report = _score(comp, config, plots_dir, settle_s, smoother=False, live=True)
     report["health"] = health_counts(recs)
-    report["sim_lag_max_s"] = sim_lag_max_s(recs)
+    report["sim_lag_max_s"], report["sim_clock"] = sim_lag(recs)
     return report
 
 
 def sim_lag_max_s(records: Iterable[Record]) -> float | None:
     """How far the live simulator fell behind real time at worst (its health's lag_ms), None without it."""
+    return sim_lag(records)[0]
+
+
+def sim_lag(records: Iterable[Record]) -> tuple[float | None, str | None]:
+    """(worst lag of the live simulator behind real time [s], the run's clock "sim" | "wall"), from the
+    simulator's health; (None, None) without it."""
     key = keys.HEALTH.key(service="sim")
-    lags = []
+    lags, clock = [], None
     for r in records:
         if r.key == key:
             try:
-                lag = decode(r.key, r.payload).details.get("lag_ms")
+                details = decode(r.key, r.payload).details
             except SchemaError:
                 continue
+            lag = details.get("lag_ms")
             if lag is not None and math.isfinite(lag):
                 lags.append(lag)
-    return round(max(lags) / 1e3, 3) if lags else None
+            if "clock_sim" in details:
+                clock = "sim" if details["clock_sim"] else "wall"
+    return (round(max(lags) / 1e3, 3) if lags else None), clock
 
 
 def _score(comp: Completion, config: CarConfig, plots_dir: str | Path | None, settle_s: float, smoother: bool,

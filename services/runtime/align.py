@@ -22,10 +22,12 @@ their reasons (`ServiceCore.reject`).
 from __future__ import annotations
 
 import bisect
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Generic, NamedTuple, TypeVar
 
 T = TypeVar("T")
+Out = TypeVar("Out")
 NS_PER_S = 1_000_000_000
 REASONS = ("wait_expired", "queue_full", "out_of_order", "end_of_input")
 
@@ -65,6 +67,14 @@ class Batch(Generic[T]):
 
     def __bool__(self) -> bool:
         return bool(self.ready or self.rejected)
+
+    def apply(self, process: Callable[[T], Iterable[Out]], reject: Callable[[str, str], None],
+              what: str = "no reference at its stamp") -> list[Out]:
+        """The outputs of process() for each released item, in stamp order; reject(reason, detail) for each
+        rejected one (a core passes its `ServiceCore.reject`)."""
+        for r in self.rejected:
+            reject(r.reason, f"stamp {r.stamp}: {what}")
+        return [o for _, item in self.ready for o in process(item)]
 
 
 class StampAligner(Generic[T]):

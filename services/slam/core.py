@@ -116,12 +116,7 @@ class SlamCore(ServiceCore):
 
     def _released(self, batch: Batch[Scan]) -> list[Output]:
         """Process the scans the aligner let through (in stamp order); count the ones it gave up on."""
-        for r in batch.rejected:
-            self.reject(r.reason, f"scan {r.stamp}: no estimator state at its stamp")
-        out: list[Output] = []
-        for _, scan in batch.ready:
-            out.extend(self._scan(scan))
-        return out
+        return batch.apply(self._scan, self.reject, "scan without an estimator state at its stamp")
 
     def _scan(self, scan: Scan) -> list[Output]:
         st = self.states.at(scan.stamp)

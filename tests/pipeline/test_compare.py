@@ -163,6 +163,7 @@ def test_problem_counts_and_the_lag_warning() -> None:
                                       "unsynced": 6}
     offline = {"pipeline": {"lidar": {"ran": True, "counts": {"motion_uncorrected": 7}}}}
     assert compare({"sim_lag_max_s": 0.5}, offline)["warnings"] == []
+    assert compare({"sim_lag_max_s": 12.0, "sim_clock": "sim"}, offline)["warnings"] == []  # stamps: sim time
     c = compare({"sim_lag_max_s": 12.0}, offline)
     assert len(c["warnings"]) == 1 and "12.0 s behind real time" in c["warnings"][0] and "7 scans" in c["warnings"][0]
     assert "warning: the live simulator" in format_comparison(c)
