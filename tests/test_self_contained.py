@@ -1,5 +1,5 @@
-"""The repository is self-contained: no .py file under services/, schemas/ or tests/ reads the folder next to
-the checkout (`../shared`, which a user's clone does not have); the fixtures are in tests/data/."""
+"""The repository is self-contained: no .py file under services/, schemas/ or tests/ reads the reading-room
+folder next to the checkout (SIBLING, which a user's clone does not have); the fixtures are in tests/data/."""
 
 from __future__ import annotations
 
@@ -13,19 +13,21 @@ from tests.data_paths import OUSTER_DATA, TEST_DATA, TRACKS_DATA, VECTORNAV_DATA
 
 ROOT = Path(__file__).resolve().parents[1]
 SCANNED = ("services", "schemas", "tests")
-# A string with "../shared" (or "..\shared") as a path, e.g. Path("../shared/data").
-UP_SHARED = re.compile(r"(^|[/\\])\.\.[/\\]shared([/\\]|$)")
+SIBLING = "shared"  # the folder beside the checkout that only the developers' machines have
+# A path string that goes up one folder into SIBLING (either slash).
+UP_SHARED = re.compile(rf"(^|[/\\])\.\.[/\\]{SIBLING}([/\\]|$)")
 # A statement that climbs out of a folder: parents[n], .parent, "..".
 CLIMBS = re.compile(r"\bparents\s*\[|\.parent\b|[\"']\.\.[\"']")
 
 
 def _is_shared_component(value: str) -> bool:
-    return value == "shared" or value.startswith(("shared/", "shared\\"))
+    return value == SIBLING or value.startswith((SIBLING + "/", SIBLING + "\\"))
 
 
 def parent_shared_refs(source: str) -> list[int]:
-    """Line numbers of references to ../shared: a "../shared" path string anywhere, or a "shared" path component
-    (the string "shared" or "shared/...") in a statement that also goes up with parents[...] / .parent / ".."."""
+    """Line numbers of references to SIBLING beside the checkout: a path string going up into it anywhere, or
+    SIBLING as a path component (alone or leading) in a statement that also goes up with parents[...] /
+    .parent / ".."."""
     tree = ast.parse(source)
     hits: set[int] = set()
     for stmt in ast.walk(tree):
@@ -67,7 +69,8 @@ def test_no_python_file_reads_the_parent_shared_folder() -> None:
     for top in SCANNED:
         for path in sorted((ROOT / top).rglob("*.py")):
             found += [f"{path.relative_to(ROOT)}:{n}" for n in parent_shared_refs(path.read_text())]
-    assert not found, "references to ../shared (use tests/data_paths.py or a config key): " + ", ".join(found)
+    assert not found, (f"references to the {SIBLING}/ folder beside the checkout (use tests/data_paths.py or a "
+                       "config key): " + ", ".join(found))
 
 
 def test_fixtures_are_in_the_repository() -> None:

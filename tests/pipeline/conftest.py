@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import argparse
+
 import pytest
 
+from services.pipeline import cli
 from services.pipeline.offline import run_pipeline
 from services.runtime import carconfig
 from services.sim.cli import load_track
@@ -26,3 +29,11 @@ def raw(config):
 @pytest.fixture(scope="session")
 def completion(raw, config):
     return run_pipeline(raw, config)
+
+
+def eval_cli(argv: list[str]) -> int:
+    """`fsd eval ARGV` in-process (its exit code), through the verb's own argument parser."""
+    ap = argparse.ArgumentParser()
+    cli.register(ap.add_subparsers())
+    args = ap.parse_args(["eval", *argv])
+    return args.func(args)

@@ -3,7 +3,6 @@ raw keys, the comparison per figure, and the failures of services that published
 
 from __future__ import annotations
 
-import argparse
 import json
 
 import numpy as np
@@ -11,7 +10,6 @@ import pytest
 
 from schemas import Header, decode, encode, keys
 from schemas.messages import Health
-from services.pipeline import cli
 from services.pipeline.compare import (
     HIGHER,
     LOWER,
@@ -27,6 +25,7 @@ from services.pipeline.compare import (
 from services.pipeline.offline import SERVICES
 from services.pipeline.report import LIVE_REASON, live_report, problem_counts, public
 from services.recorder.mcap_io import McapSink, Record
+from tests.pipeline.conftest import eval_cli
 
 SLAM_KEYS = {keys.SLAM_POSE.key(), keys.SLAM_MAP.key()}
 
@@ -169,13 +168,6 @@ def test_problem_counts_and_the_lag_warning() -> None:
     assert "warning: the live simulator" in format_comparison(c)
 
 
-def _eval_cli(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser()
-    cli.register(ap.add_subparsers())
-    args = ap.parse_args(["eval", *argv])
-    return args.func(args)
-
-
 def test_cli_rerun_writes_live_offline_comparison_and_exits_1_on_a_failure(completion, tmp_path, capsys) -> None:
     # the first 6 s without LiDAR, as recorded live, but the estimator published nothing
     t0 = completion.records[0].stamp
@@ -187,7 +179,7 @@ def test_cli_rerun_writes_live_offline_comparison_and_exits_1_on_a_failure(compl
                                                        keys.LIDAR_IMU, keys.SLAM_POSE, keys.SLAM_MAP)):
                 sink.write(r)
     out = tmp_path / "r.json"
-    assert _eval_cli([str(path), "--rerun", "--json", str(out), "--no-smoother", "--quiet"]) == 1
+    assert eval_cli([str(path), "--rerun", "--json", str(out), "--no-smoother", "--quiet"]) == 1
     rep = json.loads(out.read_text())
     assert set(rep) == {"live", "offline", "comparison", "failures"}
     assert "estimator" not in rep["live"] and rep["live"]["estimator_error"] == "no fsd/state in the recording"
@@ -197,5 +189,5 @@ def test_cli_rerun_writes_live_offline_comparison_and_exits_1_on_a_failure(compl
     captured = capsys.readouterr().out
     assert "estimator: published nothing live" in captured and "live vs offline" in captured
     # without --rerun: the old report (the missing estimator run offline), exit 0
-    assert _eval_cli([str(path), "--no-smoother", "--quiet"]) == 0
+    assert eval_cli([str(path), "--no-smoother", "--quiet"]) == 0
     assert "live vs offline" not in capsys.readouterr().out

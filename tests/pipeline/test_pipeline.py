@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import json
 import math
@@ -13,11 +12,10 @@ import pytest
 
 from schemas import Header, encode, keys
 from schemas.messages import Health
-from services.pipeline import cli
 from services.pipeline.offline import SERVICES, PipelineError, complete, run_pipeline
 from services.pipeline.report import format_report, full_report, public
 from services.recorder.mcap_io import McapSink, Record
-from tests.pipeline.conftest import SIM_S
+from tests.pipeline.conftest import SIM_S, eval_cli
 
 SLAM_KEYS = {keys.SLAM_POSE.key(), keys.SLAM_MAP.key()}
 LIDAR_KEYS = {keys.CONES.key(), keys.LIDAR_ODOMETRY.key(), keys.LIDAR_OBSTACLES.key(), keys.LIDAR_IMU.key()}
@@ -134,13 +132,6 @@ def _health(stamp: int, p50: float, p99: float) -> Health:
                   latency_p50_ms=p50, latency_p99_ms=p99, last_error="", details={})
 
 
-def _eval_cli(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser()
-    cli.register(ap.add_subparsers())
-    args = ap.parse_args(["eval", *argv])
-    return args.func(args)
-
-
 def test_cli_writes_the_json_report(raw, tmp_path, capsys) -> None:
     # a tiny recording: the first 6 s, no LiDAR
     t0 = raw[0].stamp
@@ -150,7 +141,7 @@ def test_cli_writes_the_json_report(raw, tmp_path, capsys) -> None:
             if r.stamp < t0 + 6_000_000_000 and not r.key.startswith("fsd/raw/ouster"):
                 sink.write(r)
     out = tmp_path / "report.json"
-    assert _eval_cli([str(tiny), "--json", str(out), "--no-smoother", "--settle", "1.5"]) == 0
+    assert eval_cli([str(tiny), "--json", str(out), "--no-smoother", "--settle", "1.5"]) == 0
     rep = json.loads(out.read_text())
     assert rep["settle_s"] == 1.5 and "smoother" not in rep["baselines"]
     assert math.isfinite(rep["estimator"]["position_rmse_m"]) and rep["estimator"]["position_rmse_m"] < 0.2
@@ -167,8 +158,8 @@ def test_cli_without_truth_fails_cleanly(raw, tmp_path, capsys) -> None:
         for r in raw[:20000]:
             if not r.key.startswith("fsd/truth") and not r.key.startswith("fsd/raw/ouster"):
                 sink.write(r)
-    assert _eval_cli([str(path), "--quiet"]) == 2
+    assert eval_cli([str(path), "--quiet"]) == 2
     assert "no truth" in capsys.readouterr().err
     with pytest.raises(FileNotFoundError):
-        _eval_cli([str(tmp_path / "missing.mcap")])
+        eval_cli([str(tmp_path / "missing.mcap")])
 
