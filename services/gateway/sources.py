@@ -24,7 +24,6 @@ import can
 
 from schemas import Header, keys
 from schemas.messages import CanFrame
-from services.common.timebase import gps_to_unix_ns
 from services.gateway.canlog import CanLogError, bus_name, open_log
 from services.runtime import clock as runtime_clock
 from services.runtime.node import Emit
@@ -83,7 +82,7 @@ def to_frame(msg: can.Message, bus: str, stamp_of: StampOf | None, live: bool = 
     if msg.timestamp > 0 or not live:
         rx = round(msg.timestamp * 1e6) * 1000
     else:
-        rx = max(0, gps_to_unix_ns(runtime_clock.receive_stamp(clock or runtime_clock.current())))
+        rx = runtime_clock.receive_times(clock or runtime_clock.current())[1]
     data = bytes(msg.data)
     return CanFrame(
         header=Header(stamp_of(rx) if stamp_of else 0, 0, ""),

@@ -21,7 +21,6 @@ import serial
 
 from schemas import Message, keys
 from schemas.messages import RawPacket
-from services.common.timebase import gps_to_unix_ns
 from services.ins.vn300_outputs import register_commands
 from services.runtime import clock as runtime_clock
 
@@ -38,8 +37,8 @@ def source_name(where: str) -> str:
 
 
 def raw_packet(source: str, data: bytes, clock: runtime_clock.Clock | None = None) -> RawPacket:
-    stamp = runtime_clock.receive_stamp(clock or runtime_clock.current())
-    msg = RawPacket(source=source, data=bytes(data), rx_time_ns=max(0, gps_to_unix_ns(stamp)))
+    stamp, rx = runtime_clock.receive_times(clock or runtime_clock.current())
+    msg = RawPacket(source=source, data=bytes(data), rx_time_ns=rx)
     msg.header.stamp = stamp
     return msg
 

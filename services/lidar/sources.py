@@ -16,7 +16,6 @@ from collections.abc import Callable
 
 from schemas import Message, keys
 from schemas.messages import RawPacket
-from services.common.timebase import gps_to_unix_ns
 from services.runtime import clock as runtime_clock
 
 log = logging.getLogger("fsd.lidar")
@@ -54,8 +53,8 @@ class UdpPacketSource:
                     data = sock.recv(MAX_DATAGRAM)
                 except TimeoutError:
                     continue
-                stamp = runtime_clock.receive_stamp(self.clock)
-                msg = RawPacket(source=self.name, data=data, rx_time_ns=max(0, gps_to_unix_ns(stamp)))
+                stamp, rx = runtime_clock.receive_times(self.clock)
+                msg = RawPacket(source=self.name, data=data, rx_time_ns=rx)
                 msg.header.stamp = stamp
                 self.received += 1
                 emit(self.key, msg)

@@ -281,6 +281,12 @@ def receive_stamp(clock: Clock) -> int:
     return clock.now_ns() or unix_to_gps_ns(time.time_ns())
 
 
+def receive_times(clock: Clock) -> tuple[int, int]:
+    """(receive stamp on the global base, the same as Unix ns for a RawPacket's rx_time_ns) from `clock`."""
+    stamp = receive_stamp(clock)
+    return stamp, max(0, gps_to_unix_ns(stamp))
+
+
 def unix_seconds(clock: Clock) -> Callable[[], float]:
     """`clock` as a time.time()-like function (Unix seconds), for receivers that stamp in host time."""
     return lambda: gps_to_unix_ns(receive_stamp(clock)) / NS_PER_S
