@@ -17,7 +17,8 @@ from collections.abc import Callable
 
 from schemas import decode, encode
 from services.common.timebase import NS_PER_S, SIM_EPOCH_NS
-from services.gateway.core import GatewayCore, GatewaySettings
+from services.gateway.core import GatewaySettings
+from services.gateway.service import build_core
 from services.runtime import carconfig
 from services.sim.wire_can import CanWire
 
@@ -64,17 +65,17 @@ def run(seconds: float, repeat: int) -> list[dict]:
     rows = []
 
     def decode_only() -> int:
-        core = GatewayCore(settings)
+        core = build_core(settings)
         dec = core.decoder
         return sum(dec.decode(f.bus, f.arbitration_id, f.data, f.rx_time_ns, f.is_extended) is not None
                    for _, f in frames)
 
     def core_only() -> int:
-        core = GatewayCore(settings)
+        core = build_core(settings)
         return sum(len(core.handle(k, f)) for k, f in frames)
 
     def node_path() -> int:
-        core = GatewayCore(settings)
+        core = build_core(settings)
         n = 0
         for k, p in payloads:
             for okey, omsg in core.handle(k, decode(k, p)):

@@ -11,9 +11,11 @@ stored one back, taken at the first frame when fresh (`ClockSync.restore`; count
 clock.restore_stale), so a restarted gateway publishes from its first frame on.
 
 Commands: ``fsd/cmd/can/<bus>`` (CanCommand) -> `command()` -> `CommandEncoder` with the allow-list from the
-config -> a CanFrame handed to the injected ``send`` callable (the shell's bus writer). The handler returns no
-Zenoh output; sent, refused (by reason) and failed sends are counted. The core stays pure: ``send`` and
-``bus_health`` (bus error figures of the shell's sources, merged into ``details()``) are injected.
+config -> the encoded CanFrame as an output on ``fsd/tx/can/<bus>`` (CAN_TX); refusals are counted by reason.
+The node hands CAN_TX outputs to the shell's bus writer (a `services.runtime.node.Sink`: `BusWriters`), which
+counts ``command.sent`` / ``command.send_failed``, and publishes them, so a recording holds every frame the car
+was sent. The core stays pure: it gets its DBC databases loaded (`services.gateway.service.build_core`) and
+``bus_health`` (bus error figures of the shell's sources, merged into ``details()``) injected.
 
 Duplicates: the node subscribes with ``allowed_origin=REMOTE``, so its own raw publications do not come back to
 it; a frame the bus repeats is the decoder's ``counter_repeat`` (its message counter did not advance).
@@ -35,7 +37,7 @@ from schemas.keys import Stream
 from services.common.timebase import GPS_UTC_LEAP_S, NS_PER_S, gps_ns, unix_to_gps_ns
 from services.gateway.clocksync import ClockSync, SyncQuality
 from services.gateway.commands import CommandEncoder, CommandRefused
-from services.gateway.dbc_map import DEFAULT_DBC_PATHS, DEFAULT_MAP, GatewayConfigError, load_dbcs
+from services.gateway.dbc_map import DEFAULT_DBC_PATHS, DEFAULT_MAP, GatewayConfigError
 from services.gateway.decoder import CanDecoder, Decoded
 from services.runtime.config_section import check_keys
 from services.runtime.core import Output, ServiceCore
@@ -47,9 +49,6 @@ DEFAULT_LATENCY_NS = 200_000
 KEYS = ("streams", "command_allow_list", "latency_ms", "pps_latency_ms", "time_latency_ms", "clock_window",
         "clock_min_samples", "log_file", "log_speed", "clock_state_file")
 SERVICE_KEYS = frozenset({"latency_ms"})  # per-stream keys of [services.gateway.streams.*] that are not mapping
-
-Sender = Callable[[m.CanFrame], bool]
-
 
 def _wheels(f: dict[str, Any]) -> Message:
     return m.WheelSpeeds(omega=np.asarray(f["omega"], dtype=float))
@@ -166,13 +165,13 @@ class GatewayCore(ServiceCore):
 
     def __init__(
         self,
-        settings: GatewaySettings | None = None,
-        send: Sender | None = None,
+        settings: GatewaySettings,
+        dbcs: Mapping[str, Any],
         bus_health: Callable[[], Mapping[str, float]] | None = None,
     ) -> None:
+        """`dbcs`: bus -> cantools Database of `settings.dbc_paths`, loaded by the caller."""
         super().__init__()
-        s = self.settings = settings or GatewaySettings()
-        dbcs = load_dbcs(s.dbc_paths)
+        s = self.settings = settings
         self.decoder = CanDecoder(dbcs, s.mapping)
         try:
             self.commands = CommandEncoder(dbcs, resolve_allow_list(s.allow_list, dbcs))
@@ -185,7 +184,6 @@ class GatewayCore(ServiceCore):
             time_latency_ns=s.time_latency_ns,
             holdover_ns=s.holdover_ns,
         )
-        self._send = send
         self._bus_health = bus_health
         self._kind = {name: e.get("kind", name) for name, e in s.mapping.items()}
         self._latency = {name: s.latency_ns.get(name, s.default_latency_ns) for name in s.mapping}
@@ -315,11 +313,8 @@ class GatewayCore(ServiceCore):
         frame = self.command(msg)
         if frame is None:
             return ()
-        if self._send is not None and self._send(frame):
-            self.counts["command.sent"] += 1
-        else:
-            self.counts["command.send_failed"] += 1
-        return ()
+        self.counts["command.encoded"] += 1
+        return [(keys.CAN_TX.key(frame.bus), frame)]
 
     # --- health ---------------------------------------------------------------------------------------------
     def details(self) -> dict[str, float]:

@@ -1,7 +1,8 @@
 """Builder of the gateway service: the core plus one `CanPort` per [interfaces.can.<bus>] (or a log replay).
 
-Wiring: the ports' writers are injected into the core as its ``send`` (commands go out on the bus they name),
-their `BusStatus` snapshots as ``bus_health``, and the core's ``estimate_global`` into the ports as the raw
+Wiring: the DBC files are loaded here and handed to the core; the ports' writers are the node's Sink for the
+core's CAN_TX outputs (`BusWriters`: commands go out on the bus they name), their `BusStatus` snapshots the
+core's ``bus_health``, and the core's ``estimate_global`` into the ports as the raw
 frames' stamp. Bus options: every key of [interfaces.can.<bus>] other than interface/channel/dbc is passed to
 ``can.Bus`` (e.g. ``bitrate``); an ``fsdloop`` bus gets host/port from [interfaces.canhub].
 
@@ -15,14 +16,15 @@ from __future__ import annotations
 import json
 import logging
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from services.gateway.core import GatewayCore, GatewaySettings
+from services.gateway.dbc_map import load_dbcs
 from services.gateway.sources import BusStatus, BusWriters, CanPort, LogFileSource, merged_health
 from services.runtime.carconfig import CarConfig
-from services.runtime.node import Emit, Source
+from services.runtime.node import Emit, Sink, Source
 
 BUS_KEYS = frozenset({"interface", "channel", "dbc"})
 STATE_FILE_KEY = "services.gateway.clock_state_file"
@@ -78,7 +80,12 @@ def channel_map(config: CarConfig) -> dict[str, str]:
     return {str(t["channel"]): bus for bus, t in config.section("interfaces.can").items()}
 
 
-def build(config: CarConfig) -> tuple[GatewayCore, Sequence[Source]]:
+def build_core(settings: GatewaySettings, bus_health: Callable[[], Mapping[str, float]] | None = None) -> GatewayCore:
+    """The core with its DBC files read (the only file I/O the core's inputs need)."""
+    return GatewayCore(settings, load_dbcs(settings.dbc_paths), bus_health)
+
+
+def build(config: CarConfig) -> tuple[GatewayCore, Sequence[Source | Sink]]:
     settings = GatewaySettings.from_config(config)
     buses = config.section("interfaces.can")
     log_file = config.get("services.gateway.log_file", str, "")
@@ -89,17 +96,17 @@ def build(config: CarConfig) -> tuple[GatewayCore, Sequence[Source]]:
             channel_map(config),
             speed=config.get("services.gateway.log_speed", float, 1.0),
         )
-        core = GatewayCore(settings, send=None, bus_health=merged_health({"log": replay.status}))
+        core = build_core(settings, merged_health({"log": replay.status}))
         replay.stamp_of = core.estimate_global
         return core, [replay]
     ports = {
         bus: CanPort(bus, t["interface"], t["channel"], bus_options(config, bus)) for bus, t in buses.items()
     }
     statuses: dict[str, BusStatus] = {bus: p.status for bus, p in ports.items()}
-    core = GatewayCore(settings, send=BusWriters(ports), bus_health=merged_health(statuses))
+    core = build_core(settings, merged_health(statuses))
     for p in ports.values():
         p.stamp_of = core.estimate_global
-    sources: list[Source] = list(ports.values())
+    sources: list[Source | Sink] = [*ports.values(), BusWriters(ports)]
     if config.get(STATE_FILE_KEY, str, ""):
         path = config.resolve_path(STATE_FILE_KEY)
         state = load_clock_state(path)

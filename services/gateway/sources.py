@@ -22,7 +22,7 @@ from typing import Any
 
 import can
 
-from schemas import Header, keys
+from schemas import Header, Message, keys
 from schemas.messages import CanFrame
 from services.gateway.canlog import CanLogError, bus_name, open_log
 from services.runtime import clock as runtime_clock
@@ -224,14 +224,18 @@ class CanPort:
 
 
 class BusWriters:
-    """Routes command frames to the port of their bus (the core's injected ``send``)."""
+    """The node's Sink for the core's CAN_TX outputs: each frame goes to the port of its bus (counted by the node
+    as command.sent / command.send_failed, by the port as bus.<bus>.sent / send_errors)."""
+
+    stream = keys.CAN_TX
+    name = "command"
 
     def __init__(self, ports: Mapping[str, CanPort]) -> None:
         self.ports = dict(ports)
 
-    def __call__(self, frame: CanFrame) -> bool:
-        port = self.ports.get(frame.bus)
-        return port.send(frame) if port is not None else False
+    def write(self, key: str, msg: Message) -> bool:
+        port = self.ports.get(msg.bus) if isinstance(msg, CanFrame) else None
+        return port.send(msg) if port is not None else False
 
 
 class LogFileSource:

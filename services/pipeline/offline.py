@@ -26,7 +26,7 @@ from services import registry
 from services.common.record import Record
 from services.runtime import harness
 from services.runtime.carconfig import CarConfig
-from services.runtime.core import ServiceCore
+from services.runtime.core import Output, ServiceCore
 
 
 class PipelineError(ValueError):
@@ -92,24 +92,16 @@ def _present(streams: Sequence[Stream], present_keys: set[str]) -> bool:
     return any(s.matches(k) for s in streams for k in present_keys)
 
 
-def _guard(core: ServiceCore, timed: Stream | None, times: list[float]) -> None:
-    """Wrap the core's handle (instance attribute): count exceptions as the node does, time the handles that
-    output `timed`."""
-    inner = core.handle
+def _timer(timed: Stream | None, times: list[float]) -> Callable[[Sequence[Output], float], None] | None:
+    """The harness's on_handled: the duration of each handle that output `timed` (the stage's update time)."""
+    if timed is None:
+        return None
 
-    def handle(key: str, msg):  # type: ignore[no-untyped-def]
-        t0 = time.perf_counter()
-        try:
-            out = inner(key, msg)
-        except Exception as e:  # a bug in a core must not end the evaluation; counted like the live node
-            core.counts["handler_errors"] += 1
-            core.last_error = f"{type(e).__name__}: {e}"
-            out = ()
-        if timed is not None and any(timed.matches(k) for k, _ in out):
-            times.append(time.perf_counter() - t0)
-        return out
+    def on_handled(outputs: Sequence[Output], seconds: float) -> None:
+        if any(timed.matches(k) for k, _ in outputs):
+            times.append(seconds)
 
-    core.handle = handle  # type: ignore[method-assign]
+    return on_handled
 
 
 def run_stage(stage: Stage, core: ServiceCore, records: list[Record], handled: dict[str, bool]) -> tuple[
@@ -119,9 +111,8 @@ def run_stage(stage: Stage, core: ServiceCore, records: list[Record], handled: d
         handled[k] = core.handler_for(k) is not None
     inputs = [r for r in records if handled[r.key]]
     res = StageResult(stage.service, True, inputs=len(inputs))
-    _guard(core, stage.timed, res.handle_s)
     t0 = time.perf_counter()
-    out = list(harness.drive(core, inputs))
+    out = list(harness.drive(core, inputs, on_handled=_timer(stage.timed, res.handle_s)))
     res.wall_s = time.perf_counter() - t0
     res.outputs = dict(Counter(r.key for r in out))
     res.counts = dict(core.counts)

@@ -7,12 +7,15 @@ order, so both produce the same outputs.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable, Sequence
 from typing import ClassVar
 
 from schemas import Message
 from schemas.keys import Stream
 from services.runtime.stats import Counts
+
+log = logging.getLogger("fsd.core")
 
 Output = tuple[str, Message]
 Handler = Callable[[str, Message], Sequence[Output]]
@@ -54,6 +57,21 @@ class ServiceCore:
             self.counts["unhandled"] += 1
             return ()
         return handler(key, msg)
+
+    def handle_safely(self, key: str, msg: Message) -> Sequence[Output]:
+        """`handle`, the way every driver calls it (the node, the offline harness, the pipeline): an exception
+        of the core is counted (``handler_errors``), remembered (``last_error``) and logged with its traceback
+        (the first and every 1000th), and the input gives no output. A bug in a core must not end the service,
+        the replay or the evaluation, and it must show the same way in all three."""
+        try:
+            return self.handle(key, msg)
+        except Exception as e:
+            self.counts["handler_errors"] += 1
+            self.last_error = f"{type(e).__name__}: {e}"
+            n = self.counts["handler_errors"]
+            if n == 1 or n % 1000 == 0:
+                log.exception("%s: handler failed on %s (%d so far)", self.name, key, n)
+            return ()
 
     def reject(self, reason: str, detail: str = "") -> None:
         """Count (and remember) a rejected input; the service keeps running."""

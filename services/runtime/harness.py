@@ -7,7 +7,8 @@ output file is byte-identical between runs.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Iterator
+import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
 
 from schemas import SchemaError, decode, encode
 from services.common.record import Record
@@ -23,8 +24,11 @@ def drive(
     core: ServiceCore,
     records: Iterable[Record],
     on_output: Callable[[str, object], None] | None = None,
+    on_handled: Callable[[Sequence[Output], float], None] | None = None,
 ) -> Iterator[Record]:
-    """Feed the core; yield its outputs as Records (payload encoded)."""
+    """Feed the core; yield its outputs as Records (payload encoded). A core's exception is counted as the live
+    node counts it (`ServiceCore.handle_safely`). `on_handled(outputs, seconds)` sees each handle's outputs and
+    its duration (the pipeline's update times)."""
     seq = SeqStamper()
 
     def emit(outputs: Iterable[Output], log_time: int) -> Iterator[Record]:
@@ -44,5 +48,9 @@ def drive(
             continue
         core.counts["received"] += 1
         last_log = rec.log_time
-        yield from emit(core.handle(rec.key, msg), rec.log_time)
+        t0 = time.perf_counter()
+        outputs = core.handle_safely(rec.key, msg)
+        if on_handled is not None:
+            on_handled(outputs, time.perf_counter() - t0)
+        yield from emit(outputs, rec.log_time)
     yield from emit(core.close(), last_log)

@@ -23,10 +23,12 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
+from typing import Protocol, runtime_checkable
 
 import zenoh
 
 from schemas import Message, SchemaError, decode, encode, keys
+from schemas.keys import Stream
 from schemas.messages import Health
 from services.runtime import clock as runtime_clock
 from services.runtime.core import GapCounter, SeqStamper, ServiceCore
@@ -41,6 +43,19 @@ Source = Callable[[Emit, threading.Event], None]
 _STOP = object()
 
 
+@runtime_checkable
+class Sink(Protocol):
+    """Where outputs of `stream` leave the service by hardware rather than Zenoh (the gateway's CAN writer). The
+    worker hands each such output to `write` (True: written), counts `<name>.sent` / `<name>.send_failed`, then
+    publishes it like any output, so the recording shows what went out. A builder returns sinks among its
+    sources; the core stays pure (it returns the frame, the node writes it)."""
+
+    stream: Stream
+    name: str
+
+    def write(self, key: str, msg: Message) -> bool: ...
+
+
 class Node:
     """Runs one core on a Zenoh session until stop() (or SIGINT/SIGTERM with install_signals)."""
 
@@ -48,7 +63,7 @@ class Node:
         self,
         core: ServiceCore,
         session: zenoh.Session,
-        sources: Sequence[Source] = (),
+        sources: Sequence[Source | Sink] = (),
         name: str | None = None,
         health_period_s: float = 1.0,
         block: bool = False,
@@ -59,7 +74,8 @@ class Node:
         self._sim_hist: deque[tuple[int, int]] = deque(maxlen=8)  # (monotonic, clock) at health reports
         self.name = name or core.name
         self.session = session
-        self.sources = list(sources)
+        self.sinks = [s for s in sources if isinstance(s, Sink)]
+        self.sources = [s for s in sources if not isinstance(s, Sink)]
         self.health_period_s = health_period_s
         self.congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
         self.stop_event = threading.Event()
@@ -142,18 +158,19 @@ class Node:
             if last is not None and msg.header.stamp < last:
                 self.core.counts["late"] += 1
             self._last_stamp[key] = max(msg.header.stamp, last or 0)
-            try:
-                with self._core_lock:
-                    outputs = self.core.handle(key, msg)
-            except Exception as e:  # a bug in a core must not kill the service; it is counted and logged
-                self.core.counts["handler_errors"] += 1
-                self.core.last_error = f"{type(e).__name__}: {e}"
-                log.exception("handler failed on %s", key)
-                continue
+            with self._core_lock:
+                outputs = self.core.handle_safely(key, msg)
             for okey, omsg in outputs:
+                self._write_sinks(okey, omsg)
                 self.publish(okey, omsg)
             if outputs:
                 self._lat.add((time.monotonic_ns() - t_recv) / 1e9)
+
+    def _write_sinks(self, key: str, msg: Message) -> None:
+        for sink in self.sinks:
+            if sink.stream.matches(key):
+                ok = sink.write(key, msg)
+                self.core.counts[f"{sink.name}.sent" if ok else f"{sink.name}.send_failed"] += 1
 
     def health(self) -> Health:
         p50, p99 = self._lat.percentiles_ms()

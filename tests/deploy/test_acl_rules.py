@@ -83,6 +83,7 @@ PUBLISHERS: dict[str, set[str]] = {
     keys.TRUTH_ORIGIN.template: {"sim"},
     keys.CLOCK.template: {"sim"},
     keys.CAN_COMMAND.template: set(),  # no commanding service yet; never the laptop
+    keys.CAN_TX.template: {"gateway"},
 }
 
 

@@ -15,8 +15,9 @@ import numpy as np
 
 from schemas import Header, encode, keys
 from schemas.messages import CanFrame
-from services.gateway.core import GatewayCore, GatewaySettings
+from services.gateway.core import GatewaySettings
 from services.gateway.dbc_map import load_dbcs
+from services.gateway.service import build_core
 from services.runtime import carconfig
 
 
@@ -33,7 +34,7 @@ def _real_frames() -> list[tuple[str, int, bytes]]:
 
 def run(n: int, seed: int = 0) -> dict[str, int]:
     rng = np.random.default_rng(seed)
-    core = GatewayCore(GatewaySettings.from_config(carconfig.load()))
+    core = build_core(GatewaySettings.from_config(carconfig.load()))
     dec = core.decoder
     dbcs = load_dbcs(core.settings.dbc_paths)
     ids = sorted({m.frame_id for db in dbcs.values() for m in db.messages})

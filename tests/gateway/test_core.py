@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -12,11 +13,13 @@ from schemas import Header, decode, encode, keys
 from schemas import messages as m
 from services.common.record import Record
 from services.common.timebase import NS_PER_S, SIM_EPOCH_NS, unix_to_gps_ns
-from services.gateway.core import GatewayCore, GatewaySettings
+from services.gateway.core import GatewaySettings
 from services.gateway.dbc_map import GatewayConfigError
 from services.gateway.decoder import frame_crc
-from services.gateway.service import ClockStateSaver, load_clock_state
+from services.gateway.service import ClockStateSaver, build_core, load_clock_state
+from services.gateway.sources import BusWriters
 from services.runtime.harness import drive
+from services.runtime.node import Sink
 from tests.gateway.drive import OFFSET_NS, RATES_HZ, Drive, can_frames, config, raw
 
 QUANT = {  # half a DBC step, in SI
@@ -32,7 +35,7 @@ KIND_OF_KEY = {keys.WHEELS.key(): "wheels", keys.STEERING.key(): "steering", key
 @pytest.fixture(scope="module")
 def run():
     d = Drive(seconds=6.0)
-    core = GatewayCore(GatewaySettings.from_config(config()))
+    core = build_core(GatewaySettings.from_config(config()))
     outs = [o for key, f in can_frames(d.frames) for o in core.handle(key, f)]
     return d, core, outs
 
@@ -95,7 +98,7 @@ def test_unsynced_frames_dropped_and_counted(run):
     assert core.counts["unsynced"] == sum(2 * hz for hz in RATES_HZ.values())
     assert min(msg.header.stamp for key, msg in outs if key in KIND_OF_KEY) >= SIM_EPOCH_NS + 2 * NS_PER_S - 10**6
     # no PPS at all: nothing but GNSS time comes out
-    core2 = GatewayCore(GatewaySettings.from_config(config()))
+    core2 = build_core(GatewaySettings.from_config(config()))
     no_pps = [(k, f) for k, f in can_frames(d.frames) if f.arbitration_id != 0x010]
     outs2 = [o for k, f in no_pps for o in core2.handle(k, f)]
     assert {k for k, _ in outs2} == {keys.GNSS_TIME.key()}
@@ -105,7 +108,7 @@ def test_unsynced_frames_dropped_and_counted(run):
 
 
 def test_bad_inputs_counted_never_raise():
-    core = GatewayCore(GatewaySettings.from_config(config()))
+    core = build_core(GatewaySettings.from_config(config()))
     steer = core.decoder.streams["steering"].message
 
     def steering(raw_angle: int, counter: int, crc_ok: bool = True) -> bytes:
@@ -139,12 +142,13 @@ def command(message: str, signals: dict, bus: str = "vehicle") -> m.CanCommand:
 
 
 def test_commands_allow_list_exact_bytes_and_refusals():
-    sent: list[m.CanFrame] = []
     cfg = config(**{"services.gateway.command_allow_list": ["DV_Steer"]})
-    core = GatewayCore(GatewaySettings.from_config(cfg), send=lambda f: sent.append(f) or True)
+    core = build_core(GatewaySettings.from_config(cfg))
     key = keys.CAN_COMMAND.key("vehicle")
-    assert core.handle(key, command("DV_Steer", {"DV_Steer_AngleReq": -5.0})) == ()
-    assert core.handle(key, command("DV_Steer", {"DV_Steer_AngleReq": 12.34})) == ()
+    out = [*core.handle(key, command("DV_Steer", {"DV_Steer_AngleReq": -5.0})),
+           *core.handle(key, command("DV_Steer", {"DV_Steer_AngleReq": 12.34}))]
+    assert [k for k, _ in out] == [keys.CAN_TX.key("vehicle")] * 2  # the frames to write, returned: the node writes
+    sent = [f for _, f in out]
     # -5.00 deg = -500 = 0xFE0C LE, counter 0, CRC-8/J1850 over 81 01 0C FE 00
     assert [(f.bus, f.arbitration_id, f.data) for f in sent[:1]] == [
         ("vehicle", 0x181, bytes([0x0C, 0xFE, 0x00, frame_crc(0x181, False, bytes([0x0C, 0xFE, 0x00, 0]), 3)]))]
@@ -159,25 +163,39 @@ def test_commands_allow_list_exact_bytes_and_refusals():
     ]
     for k, cmd, _ in refused:
         assert core.handle(k, cmd) == ()
-    assert len(sent) == 2 and core.counts["command.sent"] == 2
+    assert core.counts["command.encoded"] == 2
     for _, _, reason in refused:
         assert core.counts[f"rejected.command.{reason}"] >= 1
     assert core.counts["rejected"] == len(refused)
     assert core.details()["command.refused.not_allowed"] == 1.0
 
 
-def test_command_send_failure_counted_and_config_errors():
+class _Port:
+    def __init__(self, ok: bool) -> None:
+        self.ok, self.frames = ok, []
+
+    def send(self, frame: m.CanFrame) -> bool:
+        self.frames.append(frame)
+        return self.ok
+
+
+def test_bus_writers_sink_routes_by_bus_and_config_errors():
+    vehicle, sensors = _Port(True), _Port(False)
+    writers = BusWriters({"vehicle": vehicle, "sensors": sensors})  # type: ignore[dict-item]
+    assert isinstance(writers, Sink) and writers.stream is keys.CAN_TX
     cfg = config(**{"services.gateway.command_allow_list": {"vehicle": ["DV_Brake"]}})
-    core = GatewayCore(GatewaySettings.from_config(cfg), send=lambda f: False)
-    core.handle(keys.CAN_COMMAND.key("vehicle"), command("DV_Brake", {"DV_Brake_Req": 10.0}))
-    assert core.counts["command.send_failed"] == 1
+    core = build_core(GatewaySettings.from_config(cfg))
+    [(k, frame)] = core.handle(keys.CAN_COMMAND.key("vehicle"), command("DV_Brake", {"DV_Brake_Req": 10.0}))
+    assert writers.write(k, frame) and vehicle.frames == [frame] and not sensors.frames
+    assert not writers.write(k, dataclasses.replace(frame, bus="sensors"))  # that port's send failed
+    assert not writers.write(k, dataclasses.replace(frame, bus="nobus"))  # no such port
     with pytest.raises(GatewayConfigError, match="command_allow_list"):
-        GatewayCore(GatewaySettings.from_config(config(**{"services.gateway.command_allow_list": ["DV_Warp"]})))
+        build_core(GatewaySettings.from_config(config(**{"services.gateway.command_allow_list": ["DV_Warp"]})))
     with pytest.raises(GatewayConfigError, match="latency_ms"):
         GatewaySettings.from_config(config(**{"services.gateway.streams.wheels.latency_ms": "fast"}))
     bad = config(**{"services.gateway.streams.wheels.signals.fl": "WheelSpeed_XX"})
     with pytest.raises(GatewayConfigError, match="WheelSpeed_XX"):
-        GatewayCore(GatewaySettings.from_config(bad))
+        build_core(GatewaySettings.from_config(bad))
 
 
 def test_mapping_is_configuration():
@@ -188,8 +206,8 @@ def test_mapping_is_configuration():
     settings = GatewaySettings.from_config(cfg)
     assert settings.latency_ns == {"steering": 1_200_000}
     d = Drive(seconds=3.2)
-    core = GatewayCore(settings)
-    base = GatewayCore(GatewaySettings.from_config(config()))
+    core = build_core(settings)
+    base = build_core(GatewaySettings.from_config(config()))
     frames = can_frames(d.frames)
     outs = [o for k, f in frames for o in core.handle(k, f)]
     ref = [o for k, f in frames for o in base.handle(k, f)]
@@ -206,7 +224,7 @@ def test_harness_byte_identical_twice():
         recs.append(Record(key, encode(f, key), f.header.stamp, i * 1000, f.header.seq))
 
     def once() -> list[tuple]:
-        core = GatewayCore(GatewaySettings.from_config(config()))
+        core = build_core(GatewaySettings.from_config(config()))
         return [(r.key, r.payload, r.stamp, r.log_time, r.seq) for r in drive(core, recs)]
 
     a, b = once(), once()
@@ -216,7 +234,7 @@ def test_harness_byte_identical_twice():
 
 
 def test_command_method_is_pure():
-    core = GatewayCore(GatewaySettings.from_config(config(**{"services.gateway.command_allow_list": ["DV_Status"]})))
+    core = build_core(GatewaySettings.from_config(config(**{"services.gateway.command_allow_list": ["DV_Status"]})))
     f = core.command(m.CanCommand(header=Header(5, 0, ""), bus="vehicle", message="DV_Status",
                                   signals={"DV_AS_State": 3}))
     assert f is not None and (f.arbitration_id, f.dlc, f.header.stamp, f.data[:2]) == (0x190, 3, 5, b"\x03\x00")
@@ -231,21 +249,21 @@ def test_a_restarted_gateway_continues_from_the_stored_clock_fit(run, tmp_path):
     kill, back = SIM_EPOCH_NS + 4 * NS_PER_S, SIM_EPOCH_NS + round(4.3 * NS_PER_S)
     before = [(k, f) for k, f in frames if f.rx_time_ns + OFFSET_NS < kill]
     after = [(k, f) for k, f in frames if f.rx_time_ns + OFFSET_NS >= back]
-    first = GatewayCore(GatewaySettings.from_config(config()))
+    first = build_core(GatewaySettings.from_config(config()))
     for k, f in before:
         first.handle(k, f)
     path = tmp_path / "gateway_clock.json"
     ClockStateSaver(first, path).save()
     state = load_clock_state(path)
     assert state is not None and len(state["samples"]) == 4 and json.loads(path.read_text()) == state
-    restarted = GatewayCore(GatewaySettings.from_config(config()))
+    restarted = build_core(GatewaySettings.from_config(config()))
     restarted.restore_clock(state)
     outs = [(k, msg) for key, f in after for k, msg in restarted.handle(key, f) if k in KIND_OF_KEY]
     assert restarted.counts["unsynced"] == 0 and restarted.details()["clock.restored"] == 1.0
     sensor_after = [(k, f) for k, f in after if f.arbitration_id != 0x010]
     assert outs and outs[0][1].header.stamp < back + 20_000_000  # the first sensor frame after the restart
     # the same stamps as the undisturbed core's within the fit's noise
-    ref = GatewayCore(GatewaySettings.from_config(config()))
+    ref = build_core(GatewaySettings.from_config(config()))
     want = {}
     for key, f in frames:
         for k, msg in ref.handle(key, f):
@@ -258,7 +276,7 @@ def test_a_restarted_gateway_continues_from_the_stored_clock_fit(run, tmp_path):
         n = min(len(stamps), len(got[k]))
         assert n > 100 and np.abs(np.array(got[k][-n:]) - np.array(stamps[-n:])).max() < 200_000, k
     # the same fit, too old for the receive clock: refused, and the core syncs from new pulses
-    cold = GatewayCore(GatewaySettings.from_config(config()))
+    cold = build_core(GatewaySettings.from_config(config()))
     stale = {**state, "samples": [[rx - 60 * NS_PER_S, g - 60 * NS_PER_S] for rx, g in state["samples"]]}
     cold.restore_clock(stale)
     cold_outs = [k for key, f in sensor_after[:50] for k, _ in cold.handle(key, f) if k in KIND_OF_KEY]

@@ -15,6 +15,7 @@ from services.canbus.loopback import LoopbackBus
 from services.common.timebase import NS_PER_S, SIM_EPOCH_NS
 from services.gateway.decoder import frame_crc
 from services.gateway.service import build
+from services.gateway.sources import CanPort
 from services.runtime import zsession
 from services.runtime.node import Node
 from services.sim.wire_can import CanWire
@@ -50,12 +51,14 @@ def test_gateway_node_live(router: str, hub: CanHub) -> None:
             return len(got.get(key, []))
 
     subs = [client.declare_subscriber(k, on_sample) for k in
-            (keys.WHEELS.key(), keys.GNSS_TIME.key(), keys.RAW_CAN.pattern, keys.HEALTH.key("gateway"))]
+            (keys.WHEELS.key(), keys.GNSS_TIME.key(), keys.RAW_CAN.pattern, keys.CAN_TX.pattern,
+              keys.HEALTH.key("gateway"))]
     wire = CanWire(cfg)
     listener = LoopbackBus("vehicle", port=hub.port)
     node.start()
     try:
-        wait_for(lambda: all(p.status.state == 0.0 for p in sources), what="gateway buses joined the hub")
+        ports = [p for p in sources if isinstance(p, CanPort)]
+        wait_for(lambda: all(p.status.state == 0.0 for p in ports), what="gateway buses joined the hub")
         wire.connect(hub.port)
         wire.pps(0, SIM_EPOCH_NS)
         for i in range(N_WHEELS):
@@ -101,6 +104,11 @@ def test_gateway_node_live(router: str, hub: CanHub) -> None:
         h = wait_for(health_refusal, what="refusal in health")
         assert h.details["clock.synced"] == 1.0 and h.details["bus.vehicle.state"] == 0.0
         assert h.details["bus.vehicle.sent"] >= 1 and h.details["can.rx.wheels"] == N_WHEELS
+        # the node wrote what the core returned, counted it, and published it for the recording
+        assert h.counts["command.sent"] >= 1 and "command.send_failed" not in h.counts
+        with lock:
+            tx = list(got.get(keys.CAN_TX.key("vehicle"), []))
+        assert tx and bytes(tx[0].data) == bytes(frame.data) and tx[0].arbitration_id == 0x181
     finally:
         node.stop()
         wire.close()

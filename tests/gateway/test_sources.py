@@ -47,10 +47,11 @@ def test_port_reads_stamps_counts_errors_and_writes():
         assert (f1.bus, f1.arbitration_id, f1.data, f1.dlc, f1.is_extended) == ("vehicle", 0x100, b"\x01\x02", 2, False)
         assert f1.rx_time_ns == 1_234_500_000_000 and f1.header.stamp == f1.rx_time_ns + 5
         assert f2.is_extended and f2.arbitration_id == 0x18FF0001
-        assert BusWriters({"vehicle": port})(raw("vehicle", 0x181, b"\x0c\xfe\x00\x42", 0))
+        writers, tx = BusWriters({"vehicle": port}), keys.CAN_TX.key("vehicle")
+        assert writers.write(tx, raw("vehicle", 0x181, b"\x0c\xfe\x00\x42", 0))
         echo = peer.recv(2.0)
         assert (echo.arbitration_id, bytes(echo.data)) == (0x181, b"\x0c\xfe\x00\x42")
-        assert not BusWriters({"vehicle": port})(raw("sensors", 0x1, b"", 0))  # no such bus
+        assert not writers.write(tx, raw("sensors", 0x1, b"", 0))  # no such bus
     stop.set()
     t.join(2)
     assert not t.is_alive()
