@@ -12,12 +12,16 @@ Topics (services.ros2.topics names them after the keys):
 | fsd/sensor/gnss/N, fsd/sensor/ins, fsd/ref/enu | /fsd/sensor/gnssN, ... | sensor_msgs/NavSatFix |
 | fsd/sensor/imu, fsd/sensor/lidar/imu | same | sensor_msgs/Imu |
 | fsd/sensor/correvit | same | geometry_msgs/TwistStamped |
+| fsd/sensor/heading | same | sensor_msgs/Imu (frame enu; the orientation only: the yaw, its variance at [8]) |
+| fsd/sensor/wheels, fsd/sensor/steering, fsd/sensor/brakes | same | sensor_msgs/JointState (wheel_fl..rr velocity
+  rad/s; steering position rad; brake_front/rear effort Pa) |
 | (every state, every truth state) | /tf | tf2_msgs/TFMessage |
 | (the car config's mountings) | /tf_static | tf2_msgs/TFMessage, transient local |
 
 Header stamps and bag times are the measurement times, as ROS time (Unix ns: GPS - 315964800 s + 18 leap s)
-by default, or GPS ns as recorded (`--time gps`). Everything else (raw bytes, health, wheels, steering, brakes,
-the filter snapshot) has no standard ROS 2 type and is left out.
+by default, or GPS ns as recorded (`--time gps`). Everything else (raw bytes, health, the filter snapshot) has
+no standard ROS 2 type and is left out. The estimator's inputs are all there, lossless, so `fsd import ros2`
+of the bag gives the estimator the same output as the recording (tests/ros2/test_round_trip.py).
 """
 
 from __future__ import annotations
@@ -55,7 +59,8 @@ LATCHED_QOS = Qos(QosHistory.KEEP_LAST, 1, QosReliability.RELIABLE, QosDurabilit
                   QosLiveliness.AUTOMATIC, _ZERO, False)
 TF, TF_STATIC = "/tf", "/tf_static"
 EXPORTED = (keys.STATE, keys.TRUTH_STATE, keys.TRUTH_CONES, keys.CONES, keys.SLAM_MAP, keys.LIDAR_POINTS,
-            keys.LIDAR_OBSTACLES, keys.GNSS_FIX, keys.INS, keys.ENU_REF, keys.IMU, keys.LIDAR_IMU, keys.CORREVIT)
+            keys.LIDAR_OBSTACLES, keys.GNSS_FIX, keys.INS, keys.ENU_REF, keys.IMU, keys.LIDAR_IMU, keys.CORREVIT,
+            keys.HEADING, keys.WHEELS, keys.STEERING, keys.BRAKES)
 
 
 @dataclass
@@ -100,6 +105,10 @@ class _Converter:
             keys.IMU: lambda k, i, ts: [(ros_topic(k), t.IMU, to_ros.imu(i, ts))],
             keys.LIDAR_IMU: lambda k, i, ts: [(ros_topic(k), t.IMU, to_ros.imu(i, ts))],
             keys.CORREVIT: lambda k, c, ts: [(ros_topic(k), t.TWIST_STAMPED, to_ros.twist_stamped(c, ts))],
+            keys.HEADING: lambda k, h, ts: [(ros_topic(k), t.IMU, to_ros.heading_imu(h, ts))],
+            keys.WHEELS: lambda k, w, ts: [(ros_topic(k), t.JOINT_STATE, to_ros.wheel_joints(w, ts))],
+            keys.STEERING: lambda k, st, ts: [(ros_topic(k), t.JOINT_STATE, to_ros.steering_joint(st, ts))],
+            keys.BRAKES: lambda k, b, ts: [(ros_topic(k), t.JOINT_STATE, to_ros.brake_joints(b, ts))],
         }
 
     def stream(self, key: str) -> keys.Stream | None:

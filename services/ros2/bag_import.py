@@ -130,8 +130,16 @@ class _Converter:
             return from_ros.imu(ros, stamp, tm.rotation)
         if s in ("gnss1", "gnss2"):
             return from_ros.gnss_fix(ros, stamp, int(s[-1]), self.enu, tm.pos_std)
+        if s == "heading":
+            return from_ros.heading(ros, stamp, tm.std)
         if s == "correvit":
             return from_ros.optical_velocity(ros, stamp, tm.rotation)
+        if s == "wheels":
+            return from_ros.wheel_speeds(ros, stamp, tm.joints)
+        if s == "steering":
+            return from_ros.steering_angle(ros, stamp, tm.joints)
+        if s == "brakes":
+            return from_ros.brake_pressure(ros, stamp, tm.joints)
         if s == "lidar":
             return from_ros.point_cloud(ros, stamp, tm.rotation, header_s)
         if s == "can":

@@ -100,6 +100,55 @@ def optical_velocity(ros: Any, stamp: int, r: np.ndarray) -> m.OpticalVelocity:
                              angle=math.atan2(vy, vx))
 
 
+def heading(ros: Any, stamp: int, default_std: float | None = None) -> m.Heading:
+    """sensor_msgs/Imu with an orientation (a dual-antenna heading) -> Heading: the yaw in enu, its sigma from
+    orientation_covariance[8] (else the map's std_deg)."""
+    q = ros.orientation
+    yaw = quaternion_yaw((float(q.x), float(q.y), float(q.z), float(q.w)))
+    cov = np.asarray(ros.orientation_covariance, float)
+    if cov.size == 9 and cov[0] >= 0.0 and math.isfinite(cov[8]) and cov[8] > 0.0:
+        std = math.sqrt(float(cov[8]))
+    elif default_std is not None:
+        std = default_std
+    else:
+        raise ConvertError("heading Imu without a yaw variance (orientation_covariance[8]), and the map gives no "
+                           "std_deg")
+    if not math.isfinite(yaw):
+        raise ConvertError("heading Imu with a non-finite orientation")
+    return m.Heading(header=_header(stamp, "enu"), heading=yaw, std=std)
+
+
+def _joint_values(ros: Any, joints: Sequence[str], field_name: str) -> list[float]:
+    """The `field_name` values (position, velocity, effort) of the named joints of a sensor_msgs/JointState."""
+    names = [str(n) for n in ros.name]
+    values = np.asarray(getattr(ros, field_name), float)
+    missing = [j for j in joints if j not in names]
+    if missing:
+        raise ConvertError(f"JointState without joint {missing[0]!r} (has {', '.join(names) or 'none'})")
+    if len(values) != len(names):
+        raise ConvertError(f"JointState with {len(names)} names and {len(values)} {field_name} values")
+    out = [float(values[names.index(j)]) for j in joints]
+    if not all(math.isfinite(v) for v in out):
+        raise ConvertError(f"JointState with a non-finite {field_name}")
+    return out
+
+
+def wheel_speeds(ros: Any, stamp: int, joints: Sequence[str]) -> m.WheelSpeeds:
+    """sensor_msgs/JointState -> WheelSpeeds: the velocities (rad/s) of the fl, fr, rl, rr joints."""
+    return m.WheelSpeeds(header=_header(stamp, "body"), omega=np.array(_joint_values(ros, joints, "velocity")))
+
+
+def steering_angle(ros: Any, stamp: int, joints: Sequence[str]) -> m.SteeringAngle:
+    """sensor_msgs/JointState -> SteeringAngle: the position (rad, positive left) of the steering joint."""
+    return m.SteeringAngle(header=_header(stamp, "body"), angle=_joint_values(ros, joints, "position")[0])
+
+
+def brake_pressure(ros: Any, stamp: int, joints: Sequence[str]) -> m.BrakePressure:
+    """sensor_msgs/JointState -> BrakePressure: the efforts (Pa) of the front and rear circuits' joints."""
+    front, rear = _joint_values(ros, joints, "effort")
+    return m.BrakePressure(header=_header(stamp, "body"), front=front, rear=rear)
+
+
 def _cloud_dtype(ros: Any) -> np.dtype:
     names, formats, offsets = [], [], []
     for f in ros.fields:

@@ -6,12 +6,21 @@
     lla_deg = [49.33, 8.57, 96.0]   # "enu_ref", else the first fix of gnss1, as the ins takes it)
 
     [topics."/imu/data"]
-    sensor = "imu"                  # imu | gnss1 | gnss2 | enu_ref | correvit | lidar | can | truth
+    sensor = "imu"                  # imu | gnss1 | gnss2 | enu_ref | heading | correvit | wheels | steering
+                                    # | brakes | lidar | can | truth
     rpy_deg = [0.0, 0.0, 0.0]       # optional: the message frame's axes in the schema frame (imu: body,
                                     # correvit: the Correvit's, lidar: the LiDAR's); roll, pitch, yaw
     [topics."/gps/fix"]
     sensor = "gnss1"
     pos_std_m = [2.5, 2.5, 5.0]     # optional: north, east, down 1-sigma for fixes without a covariance
+
+    [topics."/heading"]             # a sensor_msgs/Imu whose orientation is the dual-antenna heading
+    sensor = "heading"
+    std_deg = 0.2                   # optional: for messages without a yaw variance
+
+    [topics."/wheels"]              # sensor_msgs/JointState
+    sensor = "wheels"               # velocities (rad/s); steering: position (rad); brakes: effort (Pa)
+    joints = ["fl", "fr", "rl", "rr"]   # optional: the joint names (default: the export's, wheel_fl ...)
 
     [topics."/can0/rx"]
     sensor = "can"
@@ -37,6 +46,7 @@ import numpy as np
 
 from schemas import keys
 from services.common.errors import InputError
+from services.ros2 import to_ros
 from services.ros2 import types as t
 from services.runtime import carconfig
 
@@ -46,14 +56,21 @@ SENSORS: dict[str, tuple[tuple[str, ...], str]] = {
     "gnss1": ((t.NAV_SAT_FIX,), keys.GNSS_FIX.key(antenna=1)),
     "gnss2": ((t.NAV_SAT_FIX,), keys.GNSS_FIX.key(antenna=2)),
     "enu_ref": ((t.NAV_SAT_FIX,), keys.ENU_REF.key()),
+    "heading": ((t.IMU,), keys.HEADING.key()),
     "correvit": ((t.TWIST_STAMPED,), keys.CORREVIT.key()),
+    "wheels": ((t.JOINT_STATE,), keys.WHEELS.key()),
+    "steering": ((t.JOINT_STATE,), keys.STEERING.key()),
+    "brakes": ((t.JOINT_STATE,), keys.BRAKES.key()),
     "lidar": ((t.POINT_CLOUD2,), keys.LIDAR_POINTS.key()),
     "can": ((t.CAN_FRAME,), keys.RAW_CAN.template),
     "truth": ((t.ODOMETRY,), keys.TRUTH_STATE.key()),
 }
 ROTATED = ("imu", "correvit", "lidar")  # the sensors whose values turn with rpy_deg
 TIME_BASES = ("unix", "gps")
-_TOPIC_KEYS = {"sensor", "rpy_deg", "pos_std_m", "bus"}
+_TOPIC_KEYS = {"sensor", "rpy_deg", "pos_std_m", "bus", "std_deg", "joints"}
+# the JointState sensors: their joints' default names (the export's) and the field read
+JOINTS: dict[str, tuple[str, ...]] = {"wheels": to_ros.WHEEL_JOINTS, "steering": (to_ros.STEERING_JOINT,),
+                                      "brakes": to_ros.BRAKE_JOINTS}
 
 
 class MapError(InputError):
@@ -68,6 +85,8 @@ class TopicMap:
     rotation: np.ndarray  # message frame axes -> schema frame axes
     pos_std: tuple[float, float, float] | None = None
     bus: str | None = None
+    std: float | None = None  # heading: rad, for messages without a variance
+    joints: tuple[str, ...] = ()  # wheels, steering, brakes
 
     @property
     def types(self) -> tuple[str, ...]:
@@ -114,6 +133,22 @@ def _topic(where: str, topic: str, entry: Any) -> TopicMap:
         std = _numbers(f"{where}.pos_std_m", entry["pos_std_m"], 3)
         if min(std) <= 0.0:
             raise MapError(f"{where}.pos_std_m: must be positive")
+    heading_std = None
+    if "std_deg" in entry:
+        if sensor != "heading":
+            raise MapError(f"{where}.std_deg: only for heading")
+        (deg,) = _numbers(f"{where}.std_deg", [entry["std_deg"]], 1)
+        if deg <= 0.0:
+            raise MapError(f"{where}.std_deg: must be positive")
+        heading_std = math.radians(deg)
+    joints = JOINTS.get(sensor, ())
+    if "joints" in entry:
+        v = entry["joints"]
+        if sensor not in JOINTS:
+            raise MapError(f"{where}.joints: only for {', '.join(JOINTS)}")
+        if not isinstance(v, list) or len(v) != len(joints) or not all(isinstance(x, str) and x for x in v):
+            raise MapError(f"{where}.joints: expected {len(joints)} joint names")
+        joints = tuple(v)
     key, bus = SENSORS[sensor][1], None
     if sensor == "can":
         bus = entry.get("bus")
@@ -122,7 +157,7 @@ def _topic(where: str, topic: str, entry: Any) -> TopicMap:
         key = keys.RAW_CAN.key(bus=bus)
     elif "bus" in entry:
         raise MapError(f"{where}.bus: only for can")
-    return TopicMap(topic, sensor, key, rot, std, bus)  # type: ignore[arg-type]
+    return TopicMap(topic, sensor, key, rot, std, bus, heading_std, joints)  # type: ignore[arg-type]
 
 
 def _overrides(name: str, mounting: Any) -> dict[str, Any]:

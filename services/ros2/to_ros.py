@@ -83,6 +83,47 @@ def imu(msg: m.Imu, stamp: int) -> Any:
                  angular_velocity=_vector(*msg.gyro), linear_acceleration=_vector(*msg.accel))
 
 
+def heading_imu(h: m.Heading, stamp: int) -> Any:
+    """The dual-antenna heading as a sensor_msgs/Imu in frame enu carrying an orientation only: the yaw
+    quaternion, its variance at [8] (roll and pitch are not measured: 0, unknown); angular velocity and linear
+    acceleration not provided (their covariance[0] = -1, as ROS marks it)."""
+    orientation_cov = np.zeros(9)
+    orientation_cov[8] = float(h.std) ** 2
+    absent = np.zeros(9)
+    absent[0] = -1.0
+    return t.new(t.IMU, header=t.header(stamp, h.header.frame or h.FRAME),
+                 orientation=_quaternion(geometry.yaw_quaternion(float(h.heading))),
+                 orientation_covariance=orientation_cov, angular_velocity_covariance=absent,
+                 linear_acceleration_covariance=absent.copy())
+
+
+WHEEL_JOINTS = ("wheel_fl", "wheel_fr", "wheel_rl", "wheel_rr")
+STEERING_JOINT = "steering"
+BRAKE_JOINTS = ("brake_front", "brake_rear")
+
+
+def _joints(stamp: int, frame: str, names: Sequence[str], position: Sequence[float] = (),
+            velocity: Sequence[float] = (), effort: Sequence[float] = ()) -> Any:
+    return t.new(t.JOINT_STATE, header=t.header(stamp, frame), name=list(names),
+                 position=np.asarray(position, float), velocity=np.asarray(velocity, float),
+                 effort=np.asarray(effort, float))
+
+
+def wheel_joints(w: m.WheelSpeeds, stamp: int) -> Any:
+    """sensor_msgs/JointState: the four wheels' angular speeds (rad/s) as velocities of WHEEL_JOINTS."""
+    return _joints(stamp, w.header.frame or w.FRAME, WHEEL_JOINTS, velocity=w.omega)
+
+
+def steering_joint(s: m.SteeringAngle, stamp: int) -> Any:
+    """sensor_msgs/JointState: the road-wheel steering angle (rad, positive left) as the position of `steering`."""
+    return _joints(stamp, s.header.frame or s.FRAME, (STEERING_JOINT,), position=(s.angle,))
+
+
+def brake_joints(b: m.BrakePressure, stamp: int) -> Any:
+    """sensor_msgs/JointState: the two circuits' pressures (Pa) as the efforts of BRAKE_JOINTS."""
+    return _joints(stamp, b.header.frame or b.FRAME, BRAKE_JOINTS, effort=(b.front, b.rear))
+
+
 def enu_covariance(std_ned: Sequence[float]) -> np.ndarray:
     """1-sigma north, east, down -> NavSatFix's covariance (east, north, up; row-major)."""
     n, e, d = (float(v) for v in std_ned)

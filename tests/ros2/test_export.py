@@ -49,11 +49,14 @@ def test_topics_types_counts(bag, drive):
         "/fsd/sensor/ins": {t.NAV_SAT_FIX}, "/fsd/ref/enu": {t.NAV_SAT_FIX}, "/fsd/sensor/correvit": {t.TWIST_STAMPED},
         "/fsd/perception/cones": {t.MARKER_ARRAY}, "/fsd/slam/map": {t.MARKER_ARRAY},
         "/fsd/truth/cones": {t.MARKER_ARRAY}, "/fsd/sensor/lidar/points": {t.POINT_CLOUD2},
+        "/fsd/sensor/heading": {t.IMU}, "/fsd/sensor/wheels": {t.JOINT_STATE}, "/fsd/sensor/steering": {t.JOINT_STATE},
+        "/fsd/sensor/brakes": {t.JOINT_STATE},
     }
     n = Counter(r.key for r in drive)
     assert len(msgs["/fsd/state"]) == n[keys.STATE.key()] > 300
     assert len(msgs["/fsd/sensor/imu"]) == n[keys.IMU.key()]
     assert len(msgs["/fsd/sensor/gnss1"]) == n[keys.GNSS_FIX.key(antenna=1)]
+    assert len(msgs["/fsd/sensor/wheels"]) == n[keys.WHEELS.key()] > 50
     assert len(msgs["/tf"]) == n[keys.STATE.key()] + n[keys.TRUTH_STATE.key()]
     assert len(msgs["/tf_static"]) == 1
     assert sum(res.per_topic.values()) == sum(len(v) for v in msgs.values())
