@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 SERVICES = Path(__file__).resolve().parents[1] / "services"
-PRODUCT = ("gateway", "ins", "lidar", "estimator", "slam")
+PRODUCT = ("gateway", "ins", "lidar", "estimator", "slam", "planner", "control")
 ALLOWED: dict[str, set[str]] = {
     **{p: {p, "runtime", "common", "recorder"} for p in PRODUCT},
     "runtime": {"runtime", "common"},

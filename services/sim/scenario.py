@@ -8,14 +8,14 @@ then every step until the car rests in the stop zone or `t_max` passes.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 from services.common.angles import wrap
 from services.sim.driver import Driver, DriverParams
 from services.sim.racing_line import DrivingLine, SpeedLimits, build_driving_line
 from services.sim.track import Track
-from services.sim.vehicle import Command, Vehicle, VehicleParams, kinematics_at, state_at_pose
+from services.sim.vehicle import Command, Vehicle, VehicleParams, VehicleState, kinematics_at, state_at_pose
 
 STOPPED_SPEED = 0.05  # [m/s]
 
@@ -54,7 +54,10 @@ class Scenario:
         dt: float = 1e-3,
         limits: SpeedLimits | None = None,
         driver: DriverParams | None = None,
+        commander: Callable[[int, VehicleState], Command] | None = None,
     ) -> None:
+        """`commander(t_ns, state)`: the car's own driver (the stack, services/sim/closed_loop.py) instead of the
+        truth driver, which then only keeps the truth's progress along the driving line (laps, s)."""
         if not 0 < dt <= 0.01:
             raise ValueError(f"dt must be in (0, 0.01] s, got {dt}")
         self.track = track
@@ -64,6 +67,7 @@ class Scenario:
         self.line: DrivingLine = build_driving_line(track, laps, limits)
         self.vehicle = Vehicle(self.params, state_at_pose(self.params, *track.start_pose))
         self.driver = Driver(self.line, self.params, driver)
+        self.commander = commander
         self.k = 0
         self.command = Command()
         self.done = False
@@ -98,7 +102,13 @@ class Scenario:
         )
 
     def step(self) -> TruthSample:
-        self.command = self.driver.command(self.vehicle.state)
+        if self.commander is None:
+            self.command = self.driver.command(self.vehicle.state)
+        else:
+            self.command = self.commander(self.t_ns, self.vehicle.state)
+            (x, y), _, _ = kinematics_at(self.vehicle.state, (0.0, 0.0))
+            self.driver.locate(x, y)  # the truth's progress only
+            self.driver.stopping = self.line.laps_done(self.driver.s) >= len(self.line.lap_s)
         self.vehicle.step(self.command, self.dt)
         self.k += 1
         if not self.done and self.driver.stopping:

@@ -1,0 +1,132 @@
+"""The track ahead from coloured cones: each boundary as an ordered chain, then the midline between them.
+
+FS rules: blue cones on the left, yellow on the right, lanes 3 m wide at the least (D 8.4; `protocols.md`).
+A boundary is grown greedily from the car: the next cone is the nearest one ahead within `max_step` whose
+direction turns by at most `max_turn` from the chain's (a false cone off the track, or one of the other side,
+breaks neither rule often enough to be taken); orange cones (timing lines, lanes) join whichever boundary they
+continue without crossing the lane. The midline pairs each cone with the other boundary's polyline
+(the nearest point on it) when the gap is a lane width; where one colour is missing (not yet seen, or gone) the
+seen boundary is offset inwards by half the nominal lane width.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from schemas.enums import ConeColour
+
+
+@dataclass(frozen=True, slots=True)
+class BoundaryParams:
+    max_step: float = 8.5  # [m] between neighbouring cones of one boundary (rules: <= 5 m; one missed: ~8 m)
+    max_turn: float = math.radians(60.0)  # chain direction change per cone
+    lane_min: float = 2.5  # [m] a left-right pair narrower than this is no lane
+    lane_max: float = 7.0
+    half_lane: float = 1.75  # [m] offset of a boundary seen alone
+    min_spacing: float = 0.5  # [m] midline points closer than this are merged
+
+
+def order_chain(xy: np.ndarray, start: np.ndarray, heading: float, p: BoundaryParams,
+                either: np.ndarray | None = None, side: float = 0.0) -> np.ndarray:
+    """The points of `xy` in driving order from `start` along `heading`: the greedy chain of the module doc.
+    `either`: cones that may belong to this boundary (orange ones: timing lines, lanes) when they lie on its
+    `side` of the chain's direction (+1 left, -1 right) or ahead of it, not across the lane."""
+    own = np.asarray(xy, float).reshape(-1, 2)
+    extra = np.zeros((0, 2)) if either is None else np.asarray(either, float).reshape(-1, 2)
+    pts = np.vstack([own, extra])
+    is_extra = np.arange(len(pts)) >= len(own)
+    free = np.ones(len(pts), bool)
+    out: list[int] = []
+    pos = np.asarray(start, float)
+    direction = np.array([math.cos(heading), math.sin(heading)])
+    while free.any():
+        d = pts - pos
+        dist = np.hypot(d[:, 0], d[:, 1])
+        cos_turn = (d @ direction) / np.maximum(dist, 1e-9)
+        lateral = direction[0] * d[:, 1] - direction[1] * d[:, 0]
+        ok = free & (dist <= p.max_step) & (cos_turn >= math.cos(p.max_turn)) & (dist > 1e-6)
+        ok &= ~is_extra | (side * lateral >= -0.5)
+        if not ok.any():
+            break
+        i = int(np.flatnonzero(ok)[np.argmin(dist[ok])])
+        free[i] = False
+        out.append(i)
+        if len(out) > 1:  # cone to cone (the car to the first cone is no direction of the boundary)
+            step = pts[i] - pos
+            direction = step / max(float(np.hypot(*step)), 1e-9)
+        pos = pts[i]
+    return pts[out] if out else np.zeros((0, 2))
+
+
+def _nearest_on_polyline(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    if len(poly) == 1:
+        return poly[0]
+    a, b = poly[:-1], poly[1:]
+    ab = b - a
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0.0, 1.0)
+    q = a + t[:, None] * ab
+    return q[np.argmin(np.hypot(*(q - p).T))]
+
+
+def _offset(chain: np.ndarray, side: float, half: float, start: np.ndarray, heading: float) -> np.ndarray:
+    """A boundary moved by `half` to its inner side (side = -1: a left boundary, moved right)."""
+    pts = np.vstack([start, chain])
+    tangent = np.gradient(pts, axis=0)[1:]
+    if len(chain) == 1:
+        tangent = np.array([[math.cos(heading), math.sin(heading)]])
+    tangent /= np.maximum(np.hypot(tangent[:, 0], tangent[:, 1]), 1e-9)[:, None]
+    normal_left = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+    return chain + side * half * normal_left
+
+
+def midline(xy: np.ndarray, colour: np.ndarray, start: np.ndarray, heading: float,
+            p: BoundaryParams | None = None) -> np.ndarray:
+    """(N, 2) midline points in driving order, from the car at `start` / `heading` (empty: nothing to go on)."""
+    p = p or BoundaryParams()
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    colour = np.asarray(colour).reshape(-1)
+    blue, yellow = xy[colour == ConeColour.BLUE], xy[colour == ConeColour.YELLOW]
+    orange = xy[(colour == ConeColour.ORANGE) | (colour == ConeColour.BIG_ORANGE)]
+    left = order_chain(blue, start, heading, p, orange, +1.0) if len(blue) else np.zeros((0, 2))
+    right = order_chain(yellow, start, heading, p, orange, -1.0) if len(yellow) else np.zeros((0, 2))
+    mids: list[np.ndarray] = []
+    for chain, other, inward in ((left, right, -1.0), (right, left, 1.0)):
+        if not len(chain):
+            continue
+        alone = _offset(chain, inward, p.half_lane, start, heading)
+        for c, c_alone in zip(chain, alone, strict=True):
+            if not len(other):
+                mids.append(c_alone)
+                continue
+            q = _nearest_on_polyline(c, other)
+            gap = float(np.hypot(*(c - q)))
+            if p.lane_min <= gap <= p.lane_max:
+                mids.append((c + q) / 2)
+            elif gap > p.lane_max:  # the other side not seen (yet) here
+                mids.append(c_alone)
+    if not mids:
+        return np.zeros((0, 2))
+    pts = np.asarray(mids)
+    # the midpoints in driving order: the same chain rule, a lane's midpoints being closer than its cones
+    pts = order_chain(pts, start, heading, BoundaryParams(max_step=p.max_step * 1.5, max_turn=p.max_turn))
+    keep = [0]
+    for i in range(1, len(pts)):
+        if np.hypot(*(pts[i] - pts[keep[-1]])) >= p.min_spacing:
+            keep.append(i)
+    return pts[keep]
+
+
+def resample(path: np.ndarray, ds: float = 1.0) -> np.ndarray:
+    """The path at even arc-length steps of `ds` (linear between its points; the end point kept): the speed
+    profile reads curvature over a fixed length, not over however the cone pairs happened to fall."""
+    pts = np.asarray(path, float)
+    if len(pts) < 2:
+        return pts
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+    keep = np.concatenate([[True], np.diff(s) > 1e-9])
+    pts, s = pts[keep], s[keep]
+    at = np.append(np.arange(0.0, s[-1], ds), s[-1])
+    return np.stack([np.interp(at, s, pts[:, 0]), np.interp(at, s, pts[:, 1])], axis=1)
