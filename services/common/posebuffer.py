@@ -78,6 +78,11 @@ class PoseBuffer:
             del self.stamps[:cut], self._rows[:cut], self._extra[:cut]
         return True
 
+    def truncate(self, stamp: int) -> None:
+        """Drop every state at or after stamp (a consumer whose state time line jumped back: services/slam)."""
+        keep = bisect.bisect_left(self.stamps, int(stamp))
+        del self.stamps[keep:], self._rows[keep:], self._extra[keep:]
+
     def _odom_xy(self, stamp: int, row: tuple[float, ...]) -> tuple[float, float]:
         """The odom position of a new state: the previous one's plus the mean body velocity over the interval,
         turned by the mean heading (the first state, or one after a gap beyond the horizon: its enu position)."""

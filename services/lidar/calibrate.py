@@ -25,6 +25,7 @@ from schemas import messages as m
 from services.common.errors import InputError, naming
 from services.lidar.core import CONES_KEY, LidarCore
 from services.lidar.odometry import OdometryParams
+from services.lidar.service import load_metadata
 from services.lidar.settings import from_config
 from services.runtime.carconfig import CAD_TO_BODY, CarConfig, load
 
@@ -77,8 +78,8 @@ def estimate_correction(detections: Sequence[np.ndarray], layout_xy: np.ndarray,
 
 def detect_cones(cfg: CarConfig, records: Iterable, metadata_json: str | None = None) -> list[np.ndarray]:
     """Cone positions (body, configured mounting) of every scan in the records."""
-    core = LidarCore(from_config(cfg, motion="none", odometry=OdometryParams(enabled=False), obstacles_every=0),
-                     metadata_json=metadata_json)
+    settings = from_config(cfg, motion="none", odometry=OdometryParams(enabled=False), obstacles_every=0)
+    core = LidarCore(settings, metadata_json=metadata_json if metadata_json is not None else load_metadata(settings))
     from services.runtime.harness import drive
     return [decode(r.key, r.payload).xy for r in drive(core, records) if r.key == CONES_KEY]
 

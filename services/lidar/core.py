@@ -1,20 +1,25 @@
 """The lidar service's pure core: Ouster packets (+ states) in, cones / obstacle points / odometry / IMU out.
 
-Inputs: RAW_OUSTER_META (SensorMetadata; or a metadata file from the settings), RAW_OUSTER_LIDAR and
+Inputs: RAW_OUSTER_META (SensorMetadata; or the metadata JSON given at construction: the node reads the
+settings' file, `service.load_metadata`; the core does no I/O), RAW_OUSTER_LIDAR and
 RAW_OUSTER_IMU (RawPacket, header.stamp = receive time on the global base), STATE or TRUTH_STATE (for motion
 correction, per `settings.motion`). A scan is complete when its window's last column arrives (or when a
 newer frame starts, if that packet was lost). Its stamp is the time of its newest column on the global base
 (`timing.ClockMap`); cones are in body at that stamp. With motion correction, a complete scan waits
 (`services.runtime.align`, bounded by `settings.align`) until a state at or after that stamp has arrived, then
 is processed: a late state is waited for, not extrapolated, so the cones are the same live and offline. Bad input
-is rejected and counted, never raised:
-no_metadata, bad_metadata, bad_packet (size, type), bad_imu_packet, bad_state, and the aligner's wait_expired,
-queue_full, out_of_order, end_of_input; invalid or missing columns and CRC errors are counted by the scan
-assembler (details()).
+is rejected and counted, never raised.
+Packets before the metadata (a replay or a live start: the sensor's UDP packets overtake the metadata message)
+are held, up to `settings.metadata_wait_packets` (details `metadata_wait.held`), and handled in arrival order
+once it arrives (counted `metadata_wait.released`); only a packet pushed out of a full hold is an error.
+Rejections: no_metadata (pushed out of the hold, or still held at the end of input), bad_metadata, bad_packet
+(size, type), bad_imu_packet, bad_state, and the aligner's wait_expired, queue_full, out_of_order, end_of_input;
+invalid or missing columns and CRC errors are counted by the scan assembler (details()).
 """
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -65,8 +70,7 @@ class LidarCore(ServiceCore):
         self.last_cones = 0
         self._odo_prev: int | None = None
         self._odo = KissOdometry(settings.odometry) if settings.odometry.enabled else None
-        if metadata_json is None and settings.metadata_path is not None:
-            metadata_json = settings.metadata_path.read_text()
+        self._held: deque[tuple[str, Message]] = deque()  # packets before the metadata, in arrival order
         if metadata_json is not None:
             self._set_metadata(metadata_json)
             if self.info is None:
@@ -103,7 +107,20 @@ class LidarCore(ServiceCore):
 
     def _on_meta(self, key: str, msg: Message) -> Sequence[Output]:
         self._set_metadata(msg.json)
-        return ()
+        if self.info is None or not self._held:
+            return ()
+        held, self._held = self._held, deque()
+        self.counts["metadata_wait.released"] += len(held)
+        return [o for k, packet in held for o in self.handle(k, packet)]
+
+    def _hold(self, key: str, msg: Message) -> None:
+        """A packet before the metadata: held for it (module doc); a full hold rejects its oldest packet."""
+        self._held.append((key, msg))
+        if len(self._held) > self.settings.metadata_wait_packets:
+            old_key, _ = self._held.popleft()
+            kind = "IMU" if old_key == keys.RAW_OUSTER_IMU.key() else "lidar"
+            self.reject("no_metadata", f"{kind} packet held longer than {self.settings.metadata_wait_packets} "
+                                       "packets for the sensor metadata")
 
     # --- states ----------------------------------------------------------------------------------------------
     def _on_state(self, key: str, msg: Message) -> Sequence[Output]:
@@ -123,7 +140,7 @@ class LidarCore(ServiceCore):
     # --- IMU -------------------------------------------------------------------------------------------------
     def _on_imu(self, key: str, msg: Message) -> Sequence[Output]:
         if self.info is None:
-            self.reject("no_metadata", "IMU packet before the sensor metadata")
+            self._hold(key, msg)
             return ()
         try:
             imu = decode_imu_packet(msg.data)
@@ -142,7 +159,7 @@ class LidarCore(ServiceCore):
     # --- lidar -----------------------------------------------------------------------------------------------
     def _on_lidar(self, key: str, msg: Message) -> Sequence[Output]:
         if self.info is None:
-            self.reject("no_metadata", "lidar packet before the sensor metadata")
+            self._hold(key, msg)
             return ()
         try:
             block = decode_lidar_packet(msg.data, self.format)
@@ -163,6 +180,9 @@ class LidarCore(ServiceCore):
 
     def close(self) -> Sequence[Output]:
         if self.info is None:
+            for _ in range(len(self._held)):
+                self.reject("no_metadata", "packet without sensor metadata at the end of input")
+            self._held.clear()
             return ()
         scan = self.assembler.flush()
         out = self._complete(scan) if scan is not None else []
@@ -235,6 +255,8 @@ class LidarCore(ServiceCore):
             d |= {"align.waiting": float(len(self.align)), "align.waited": float(self.align.waited)}
         if self.info is not None:
             d.update({f"scan.{k}": float(v) for k, v in self.assembler.counters.items()})
+        if self._held:
+            d["metadata_wait.held"] = float(len(self._held))
         if self.clock.ready:
             d["clock_offset_s"] = self.clock.offset_ns / 1e9
         return d

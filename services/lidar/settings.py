@@ -38,15 +38,20 @@ class LidarSettings:
     metadata_path: Path | None = None
     obstacles_every: int = 4  # publish every n-th non-ground point on LIDAR_OBSTACLES (0: none)
     min_columns: float = 0.5  # a scan with fewer received columns (fraction of the window) is dropped
+    # packets held until the sensor metadata arrives (about 2.7 s of an OS1-64 at 1024x10: 640 lidar + 100 IMU
+    # packets/s); beyond that the oldest held one is rejected no_metadata
+    metadata_wait_packets: int = 2048
 
     def __post_init__(self) -> None:
         if self.motion not in MOTION_SOURCES:
             raise ValueError(f"motion source {self.motion!r} not one of {', '.join(MOTION_SOURCES)}")
+        if self.metadata_wait_packets < 0:
+            raise ValueError(f"metadata_wait_packets must be >= 0, got {self.metadata_wait_packets}")
 
 
 # the keys of [services.lidar] itself (its tables are checked by their own loaders)
-KEYS = ("motion", "metadata", "udp", "max_range_m", "obstacles_every", "min_columns", "clock", "colour", "ground",
-        "cluster", "check", "noise", "odometry", "align")
+KEYS = ("motion", "metadata", "metadata_wait_packets", "udp", "max_range_m", "obstacles_every", "min_columns",
+        "clock", "colour", "ground", "cluster", "check", "noise", "odometry", "align")
 
 
 def _params(cfg: CarConfig, key: str, cls: type[T]) -> T:
@@ -54,8 +59,8 @@ def _params(cfg: CarConfig, key: str, cls: type[T]) -> T:
 
 
 def from_config(cfg: CarConfig, **overrides: object) -> LidarSettings:
-    """[services.lidar] keys: motion, metadata, obstacles_every, min_columns, clock (mode, window_s,
-    min_latency_ms; with mode "fixed" also offset_s, drift_ppm, ref_gps_s), odometry (enabled, voxel_m, ...),
+    """[services.lidar] keys: motion, metadata, metadata_wait_packets, obstacles_every, min_columns, clock (mode,
+    window_s, min_latency_ms; with mode "fixed" also offset_s, drift_ppm, ref_gps_s), odometry (enabled, voxel_m, ...),
     and the pipeline tables ground, cluster, check, noise (PositionNoise: range_std_m, ...), colour (blue,
     yellow, orange, white, black reflectivities; sigma_log, min_confidence, ...).
 
@@ -107,7 +112,8 @@ def from_config(cfg: CarConfig, **overrides: object) -> LidarSettings:
                         motion=cfg.get(f"{SECTION}.motion", str, "state"),
                         metadata_path=cfg.resolve_path(f"{SECTION}.metadata") if meta else None,
                         obstacles_every=cfg.get(f"{SECTION}.obstacles_every", int, 4),
-                        min_columns=cfg.get(f"{SECTION}.min_columns", float, 0.5))
+                        min_columns=cfg.get(f"{SECTION}.min_columns", float, 0.5),
+                        metadata_wait_packets=cfg.get(f"{SECTION}.metadata_wait_packets", int, 2048))
     kwargs.update(overrides)
     try:
         return LidarSettings(**kwargs)

@@ -60,7 +60,12 @@ class SlamConfig:
     loc_iterations: int = 3
     # output
     map_publish_every: int = 10           # scans between ConeMap messages
-    state_buffer_s: float = 2.0
+    # states kept behind the newest: a scan older than that is rejected no_state, so this is how far the cones may
+    # lag the estimator (a LiDAR behind on a loaded machine; the estimator without output delay runs ahead)
+    state_buffer_s: float = 10.0
+    # a state this much older than the newest is a new time line (the estimator restarted or reset after a time
+    # jump, a new replay, or the newest was a bad stamp): the buffer starts again from it (state_timeline_reset)
+    state_jump_s: float = 2.0
     # time alignment (services/runtime/align.py): a scan waits for the state that covers its stamp
     align_max_wait_s: float = 1.0         # ... at most this long (scan time); then rejected wait_expired
     align_max_queue: int = 32             # ... with at most this many scans waiting

@@ -38,6 +38,12 @@ tentative landmarks and those seen fewer than `min_sightings` times. A map that 
 (any recording run offline) or when a map was given at start is ignored (`map_ignored`); an unusable one
 (inconsistent shapes, no cones, NaN, a covariance that is not positive definite, duplicate ids, an unknown
 colour, a frozen map of fewer than 3 cones) is a counted rejection (`rejected.map_*`).
+
+State time line (issue #18): a state more than `state_jump_s` ahead of the newest is held until the next one
+shows whether the states moved on (a gap: it is taken) or not (a wrong stamp: rejected `state_stamp_jump`), so
+one bad stamp cannot empty the buffer; a state more than that behind the newest starts the time line again from
+it (`state_timeline_reset`). States are kept `state_buffer_s` (10 s) behind the newest: without output delay the
+estimator's states run ahead of the cones by the LiDAR's whole latency, which a loaded machine stretches.
 """
 
 from __future__ import annotations
@@ -122,11 +128,14 @@ class SlamCore(ServiceCore):
         self.localiser: Localiser | None = Localiser(cone_map, self.cfg) if cone_map is not None else None
         self.frozen_map: ConeMap | None = cone_map
         self._kf: tuple[int, np.ndarray] | None = None  # (stamp, odom pose) of the last keyframe
+        self._kf_enu: tuple[np.ndarray, np.ndarray] | None = None  # its enu pose and state covariance
         self.scans = 0
         self.pose = np.zeros(3)
         self.pose_cov = np.eye(3)
         self._kept_map: ConeMap | None = None  # the previous process's map, started from at the first scan
         self._cones_seen = False
+        self._jumped = False  # the state time line started again since the last keyframe (_new_timeline)
+        self._ahead: VehicleState | None = None  # a state far ahead of the newest, held for the next (_on_state)
         self.on(keys.STATE, self._on_state)
         self.on(keys.CONES, self._on_cones)
         self.on(keys.SLAM_MAP, self._on_own_map)
@@ -142,10 +151,42 @@ class SlamCore(ServiceCore):
         if not (np.all(np.isfinite(x[:6])) and np.all(np.isfinite(msg.cov[:3, :3]))):
             self.reject("state_not_finite")
             return ()
-        if not self.states.add(msg.header.stamp, x[:3], x[3:6], extra=np.asarray(msg.cov, float)):
-            self.reject("state_out_of_order", f"stamp {msg.header.stamp}")
+        stamp, newest = msg.header.stamp, self.states.newest
+        jump = round(self.cfg.state_jump_s * 1e9)
+        out: list[Output] = []
+        if self._ahead is not None:  # the state before this one was far ahead of the others: a gap, or a bad stamp
+            ahead, self._ahead = self._ahead, None
+            if stamp > ahead.header.stamp:
+                out = self._add_state(ahead)
+            else:
+                self.reject("state_stamp_jump", f"a state at {ahead.header.stamp} between {newest} and {stamp}")
+        elif newest is not None and stamp > newest + jump:
+            self._ahead = msg  # held until the next state says which (below: the buffer is not cut by it)
             return ()
-        return self._released(self.align.advance(msg.header.stamp))
+        if newest is not None and stamp < newest - jump:
+            return out + self._new_timeline(stamp, newest, msg)
+        return out + self._add_state(msg)
+
+    def _add_state(self, msg: VehicleState) -> list[Output]:
+        x, stamp = msg.x, msg.header.stamp
+        if not self.states.add(stamp, x[:3], x[3:6], extra=np.asarray(msg.cov, float)):
+            self.reject("state_out_of_order", f"stamp {stamp}")
+            return []
+        return self._released(self.align.advance(stamp))
+
+    def _new_timeline(self, stamp: int, newest: int, msg: VehicleState) -> list[Output]:
+        """A state far older than the newest (config.state_jump_s; the estimator reset after a time jump, or a new
+        replay into a running stack): the states from its stamp on are dropped and the time line goes on from it,
+        where every later state used to be out of order and every scan `no_state` for the rest of the run. Scans
+        waiting are processed with the old states first; when none is left before the new one (a jump back beyond
+        the buffer), the next keyframe's odometry spans the jump with the estimator's enu poses."""
+        out = self._released(self.align.flush())
+        self.counts["state_timeline_reset"] += 1
+        self.last_error = f"state_timeline_reset: state at {stamp} after one at {newest}"
+        self.states.truncate(stamp)  # the states before it stay: their odom frame carries on
+        self.align = StampAligner(self.align.params)
+        self._jumped = self._kf is not None and not self.states
+        return out + self._add_state(msg)
 
     def _on_cones(self, key: str, msg: Message) -> Sequence[Output]:
         assert isinstance(msg, Cones)
@@ -213,7 +254,7 @@ class SlamCore(ServiceCore):
             self.pose, self.pose_cov = self.localiser.pose, self.localiser.cov
         if kept is not None and not found:
             self.counts["map_restore_unmatched"] += 1
-        self._kf = (scan.stamp, odom)
+        self._keyframe(scan.stamp, odom, pose, cov6)
 
     def _restore(self, kept: ConeMap) -> None:
         """Carry on with the previous process's map: localise against a frozen one, else seed the mapper."""
@@ -229,9 +270,16 @@ class SlamCore(ServiceCore):
     def _next(self, scan: Scan, pose: np.ndarray, cov6: np.ndarray, odom: np.ndarray, out: list[Output]) -> None:
         assert self._kf is not None
         t_kf, odom_kf = self._kf
-        # odometry from the odom frame (the twist integrated): the enu poses jump at every GNSS correction
-        delta = between(odom_kf, odom)
-        q = odometry_noise(self.cfg, delta, (scan.stamp - t_kf) * 1e-9, cov6)
+        if self._jumped and self._kf_enu is not None:
+            # across a new state time line the odom frames differ: the estimator's enu poses, with both covariances
+            enu_kf, cov_kf = self._kf_enu
+            delta = between(enu_kf, pose)
+            c = np.asarray(cov_kf, float)[:3, :3] + np.asarray(cov6, float)[:3, :3]
+            q = odometry_noise(self.cfg, delta, 0.0, cov6) + 0.5 * (c + c.T)
+        else:
+            # odometry from the odom frame (the twist integrated): the enu poses jump at every GNSS correction
+            delta = between(odom_kf, odom)
+            q = odometry_noise(self.cfg, delta, (scan.stamp - t_kf) * 1e-9, cov6)
         if self.localiser is None:
             assert self.mapper is not None
             if np.hypot(delta[0], delta[1]) < self.cfg.keyframe_min_m and abs(delta[2]) < self.cfg.keyframe_min_rad:
@@ -249,7 +297,10 @@ class SlamCore(ServiceCore):
             assert self.localiser is not None
             self.localiser.step(delta, q, scan)
             self.pose, self.pose_cov = self.localiser.pose, self.localiser.cov
-        self._kf = (scan.stamp, odom)
+        self._keyframe(scan.stamp, odom, pose, cov6)
+
+    def _keyframe(self, stamp: int, odom: np.ndarray, pose: np.ndarray, cov6: np.ndarray) -> None:
+        self._kf, self._kf_enu, self._jumped = (stamp, odom), (pose, cov6), False
 
     # --- modes and output -----------------------------------------------------------------------------------
     def freeze(self, stamp: int = 0) -> ConeMap:
@@ -292,7 +343,9 @@ class SlamCore(ServiceCore):
         return d
 
     def close(self) -> Sequence[Output]:
-        out = self._released(self.align.flush())
+        ahead, self._ahead = self._ahead, None
+        out = self._add_state(ahead) if ahead is not None else []
+        out += self._released(self.align.flush())
         if self._kf is None:
             return out
         m = self.mapper.cone_map(with_cov=True, min_sightings=self.cfg.min_sightings) \

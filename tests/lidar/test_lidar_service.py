@@ -137,7 +137,9 @@ def test_bad_input_is_counted_not_raised(cfg, autocross):
     core = LidarCore(from_config(cfg, odometry=NO_ODO, motion="none"))
     lk, ik, mk = keys.RAW_OUSTER_LIDAR.key(), keys.RAW_OUSTER_IMU.key(), keys.RAW_OUSTER_META.key()
     good = decode(lk, lidar[0].payload)
-    assert list(core.handle(lk, good)) == [] and core.counts["rejected.no_metadata"] == 1
+    # before the metadata a packet is held for it, not rejected (tests/lidar/test_metadata_wait.py)
+    assert list(core.handle(lk, good)) == [] and core.details()["metadata_wait.held"] == 1
+    assert core.counts["rejected"] == 0
     core.handle(mk, m.SensorMetadata(source="x", json="{not json"))
     core.handle(mk, m.SensorMetadata(source="x", json='{"lidar_mode": "1024x10"}'))
     assert core.counts["rejected.bad_metadata"] == 2
@@ -146,6 +148,7 @@ def test_bad_input_is_counted_not_raised(cfg, autocross):
     core.handle(mk, bad_profile)
     assert core.counts["rejected.bad_metadata"] == 3
     core.handle(mk, decode(mk, meta.payload))
+    assert core.counts["metadata_wait.released"] == 1 and "metadata_wait.held" not in core.details()
     for data in (good.data[:-1], good.data + b"\0", b"", b"\xff" * 48):
         core.handle(lk, m.RawPacket(header=Header(good.header.stamp), source="x", data=data, rx_time_ns=0))
     assert core.counts["rejected.bad_packet"] == 4
@@ -166,7 +169,7 @@ def test_bad_input_is_counted_not_raised(cfg, autocross):
         out += core.handle(lk, msg)
     assert core.details()["scan.invalid_columns"] == 32 * 16
     assert [k for k, _ in out] == [keys.CONES.key(), keys.LIDAR_OBSTACLES.key()]
-    assert core.counts["rejected"] == 1 + 3 + 4 + 2
+    assert core.counts["rejected"] == 3 + 4 + 2
 
 
 def test_lidar_imu_packets_become_body_frame_imu(cfg, autocross):
