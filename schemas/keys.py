@@ -110,3 +110,31 @@ def stream_for(key: str) -> Stream | None:
 def type_for(key: str) -> type[Message] | None:
     s = stream_for(key)
     return s.type if s else None
+
+
+# Zenoh QoS of every stream (services/runtime/node.py declares each publisher with it). Priorities: commands
+# first, then the state and the clock (what the car acts on), the sensors the state is made of, then perception
+# and SLAM, then the bulk (points, raw Ouster packets): under congestion a higher priority's batches leave
+# first. Congestion control: BLOCK for every stream, since the consumers that must not lose anything (the
+# recorder, the estimator) are on the car; a subscriber that may miss samples (the laptop) is served by the
+# router, which overrides its egress to DROP and downsamples it (deploy/zenoh/router.json5 "qos" and
+# "downsampling"), so a slow laptop never pushes back on the car. Names are zenoh.Priority members.
+PRIORITIES: tuple[tuple[str, str], ...] = (  # (key expression prefix, priority), first match wins
+    ("fsd/cmd/", "REAL_TIME"),
+    ("fsd/tx/", "REAL_TIME"),
+    ("fsd/state", "INTERACTIVE_HIGH"),
+    ("fsd/clock", "INTERACTIVE_HIGH"),
+    ("fsd/sensor/lidar/points", "DATA_LOW"),
+    ("fsd/perception/lidar/points", "DATA_LOW"),
+    ("fsd/raw/ouster/", "DATA_LOW"),
+    ("fsd/sensor/", "DATA_HIGH"),
+    ("fsd/raw/", "DATA_HIGH"),
+    ("fsd/time/", "DATA_HIGH"),
+    ("fsd/ref/", "DATA_HIGH"),
+)
+DEFAULT_PRIORITY = "DATA"  # cones, lidar odometry, SLAM, the filter snapshot, health, truth
+
+
+def priority_for(key: str) -> str:
+    """The zenoh.Priority name a key is published with."""
+    return next((p for prefix, p in PRIORITIES if key.startswith(prefix)), DEFAULT_PRIORITY)

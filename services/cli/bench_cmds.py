@@ -16,6 +16,8 @@ BENCHES = {
     "recorder": "services.bench.recorder",
     "lidar_sim": "services.bench.lidar_sim",
     "recovery": "services.bench.recovery",
+    "laptop": "services.bench.laptop",
+    "stack": "services.bench.stack",
 }
 
 

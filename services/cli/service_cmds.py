@@ -28,7 +28,7 @@ def cmd_service(args: argparse.Namespace) -> int:
     clock.attach(session)
     logging.getLogger("fsd.clock").info("clock: %s", "simulated time (fsd/clock)" if clock.name == "sim"
                                         else "wall (host clock)")
-    node = Node(core, session, sources=sources, name=args.name, block=args.block, clock=clock)
+    node = Node(core, session, sources=sources, name=args.name, block=not args.drop, clock=clock)
     # what exists now (modules, config, DBC tables, the core) lives as long as the process: frozen, the
     # cyclic collector stops traversing it on every full collection (shorter pauses on the message path)
     gc.collect()
@@ -85,7 +85,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("name", choices=registry.names())
     p.add_argument("--connect")
     p.add_argument("--config")
-    p.add_argument("--block", action="store_true", help="blocking congestion control (lossless, may stall)")
+    p.add_argument("--drop", action="store_true",
+                   help="drop under congestion instead of blocking (the default blocks: lossless towards the car)")
     p.set_defaults(func=cmd_service)
 
     p = sub.add_parser("process")

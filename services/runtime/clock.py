@@ -193,7 +193,19 @@ class SimClock:
                 return
             self.update(msg.header.stamp, t, msg.period_ns)
 
-        self._sub = session.declare_subscriber(key, on_sample)  # type: ignore[attr-defined]
+        # a FIFO drained by a thread, not a callback: zenoh's network thread must never wait for this process's
+        # GIL, since that stalls every sample of the session (the node's inputs too) and, under blocking
+        # congestion control, the router and the publishers behind it (services/runtime/node.py)
+        import zenoh
+
+        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(1024))  # type: ignore[attr-defined]
+        threading.Thread(target=_drain, args=(self._sub, on_sample), name="sim-clock", daemon=True).start()
+
+
+def _drain(sub: object, on_sample: Callable[[object], None]) -> None:
+    """Hand every sample of a FIFO subscriber to on_sample until it is undeclared."""
+    for sample in sub.handler:  # type: ignore[attr-defined]
+        on_sample(sample)
 
 
 class ClockFile:

@@ -1,6 +1,7 @@
 """The thin node shell: Zenoh in and out, health, liveliness, signals. All logic lives in the core.
 
-Zenoh callbacks only enqueue (key, payload, receive time); one worker thread decodes, calls the core in arrival
+Each subscription's zenoh FIFO is drained by a thread that only enqueues (key, payload, receive time), so
+zenoh's network thread never waits for the GIL; one worker thread decodes, calls the core in arrival
 order, and publishes what it returns. Sources (hardware readers of driver services) run in their own threads
 and hand raw messages to the same queue, which are also published on their raw key.
 Latched keys (schemas.keys.LATCHED, services/runtime/latch.py): the node keeps the last sample of each it
@@ -41,6 +42,7 @@ log = logging.getLogger("fsd.node")
 Emit = Callable[[str, Message], None]
 Source = Callable[[Emit, threading.Event], None]
 _STOP = object()
+RX_FIFO = 1 << 16  # samples per subscriber that zenoh holds while Python is busy
 
 
 @runtime_checkable
@@ -66,7 +68,7 @@ class Node:
         sources: Sequence[Source | Sink] = (),
         name: str | None = None,
         health_period_s: float = 1.0,
-        block: bool = False,
+        block: bool = True,
         clock: runtime_clock.Clock | None = None,
     ) -> None:
         self.core = core
@@ -77,6 +79,8 @@ class Node:
         self.sinks = [s for s in sources if isinstance(s, Sink)]
         self.sources = [s for s in sources if not isinstance(s, Sink)]
         self.health_period_s = health_period_s
+        # BLOCK (the default): the car's own consumers (recorder, estimator) lose nothing; a laptop is served by
+        # the router, which drops and downsamples towards it (schemas/keys.py PRIORITIES, deploy/zenoh/)
         self.congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
         self.stop_event = threading.Event()
         self._q: queue.Queue = queue.Queue(maxsize=100_000)
@@ -101,7 +105,8 @@ class Node:
     def _publisher(self, key: str) -> zenoh.Publisher:
         pub = self._pubs.get(key)
         if pub is None:
-            pub = self.session.declare_publisher(key, congestion_control=self.congestion)
+            pub = self.session.declare_publisher(key, congestion_control=self.congestion,
+                                                 priority=getattr(zenoh.Priority, keys.priority_for(key)))
             self._pubs[key] = pub
         return pub
 
@@ -117,6 +122,11 @@ class Node:
         self.latch.keep(key, payload)
         self._out.tick(key)
         self.core.counts["published"] += 1
+
+    def _receive(self, sub: zenoh.Subscriber) -> None:
+        """Take samples from a subscriber's FIFO until it is undeclared."""
+        for sample in sub.handler:
+            self._on_sample(sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
@@ -215,9 +225,13 @@ class Node:
         for key, payload in fetch(self.session, wanted(self.core.inputs())):
             self._q.put((key, payload, time.monotonic_ns()))
         for pattern in self.core.inputs():
-            # REMOTE only: what this node publishes (its sources' raw messages) it already handles itself
-            self._subs.append(self.session.declare_subscriber(pattern, self._on_sample,
-                                                              allowed_origin=zenoh.Locality.REMOTE))
+            # REMOTE only: what this node publishes (its sources' raw messages) it already handles itself. A FIFO,
+            # not a callback: zenoh's network thread then never waits for the GIL, which under blocking congestion
+            # control would hold back the router and every publisher behind it (recorder/live.py does the same)
+            sub = self.session.declare_subscriber(pattern, zenoh.handlers.FifoChannel(RX_FIFO),
+                                                  allowed_origin=zenoh.Locality.REMOTE)
+            self._subs.append(sub)
+            self._threads.append(threading.Thread(target=self._receive, args=(sub,), name=f"rx-{pattern}", daemon=True))
         self._threads.append(threading.Thread(target=self._fatal(self._worker), name=f"{self.name}-core", daemon=True))
         self._threads.append(
             HealthPublisher(self.session, self.name, self.health, self.stop_event, self.health_period_s)

@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
+import zenoh
+
 from schemas import SchemaError, decode, keys
 from schemas.messages import Health
 from services.runtime import zsession
@@ -75,6 +77,11 @@ class Child:
     @property
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
+
+
+def _keep_latched(sub: zenoh.Subscriber, latch: Latch) -> None:
+    for sample in sub.handler:
+        latch.keep(str(sample.key_expr), sample.payload.to_bytes())
 
 
 class Supervisor:
@@ -307,9 +314,10 @@ class Supervisor:
             session.declare_subscriber(keys.HEALTH.pattern, self._on_health)
             # a holder of every latched key (module doc): the session owns the latch's queryables
             latch = Latch(session)
-            for stream in keys.LATCHED:
-                session.declare_subscriber(stream.pattern,
-                                           lambda s, keep=latch.keep: keep(str(s.key_expr), s.payload.to_bytes()))
+            for stream in keys.LATCHED:  # FIFOs, not callbacks: fsd/state comes at 200 Hz (services/runtime/node.py)
+                sub = session.declare_subscriber(stream.pattern, zenoh.handlers.FifoChannel(1024))
+                threading.Thread(target=_keep_latched, args=(sub, latch), name=f"latch-{stream.pattern}",
+                                 daemon=True).start()
         except KeyboardInterrupt:  # stopped before a router answered
             return
         except Exception as e:

@@ -23,6 +23,10 @@ ENV_CONNECT = "FSD_ZENOH_CONNECT"
 ENV_USER = "FSD_ZENOH_USER"
 ENV_PASSWORD = "FSD_ZENOH_PASSWORD"
 CLI_TIMEOUT_S = 3.0  # a command-line verb's connect timeout: it fails in one line instead of waiting for ever
+# batches (64 KB each) per priority queue of every link (zenoh's default: 2; at most 16; allocated lazily)
+ROUTER_QUEUE = {"control": 2, "real_time": 4, "interactive_high": 8, "interactive_low": 8, "data_high": 16,
+                "data": 16, "data_low": 16, "background": 4}
+RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 _ZENOH_TIMEOUT = "Timeout!"  # what zenoh.open's error says when no endpoint gave a session in time
 
 
@@ -54,6 +58,9 @@ def make_config(
     if mode == "client" and connect:
         # Keep trying the router rather than giving up at start (supervised services may start first).
         cfg.insert_json5("connect/timeout_ms", "-1")
+        # and, once connected, back within about a second of the router's return (a laptop whose link came
+        # back, a restarted router): zenoh's default backs off to 4 s between tries
+        cfg.insert_json5("connect/retry", json.dumps(RECONNECT))
     if listen:
         cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
     elif mode != "router":
@@ -136,5 +143,11 @@ def _zenoh_message(e: BaseException) -> str:
 
 
 def open_router(listen: str | Sequence[str] = DEFAULT_ENDPOINT, config_file: str | None = None) -> zenoh.Session:
+    """A router. Without a config file (`fsd run`, `fsd up`): the transmission queues of
+    deploy/zenoh/router.json5 (ROUTER_QUEUE), so that a consumer that falls behind for a moment (a starved
+    recorder) is buffered before blocking congestion control holds back its publishers."""
     eps = [listen] if isinstance(listen, str) else list(listen)
-    return zenoh.open(make_config("router", listen=eps, config_file=config_file))
+    cfg = make_config("router", listen=eps, config_file=config_file)
+    if config_file is None:
+        cfg.insert_json5("transport/link/tx/queue/size", json.dumps(ROUTER_QUEUE))
+    return zenoh.open(cfg)

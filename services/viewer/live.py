@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import zenoh
 
 from schemas import keys
+from services.viewer.linkwatch import LinkWatch
 from services.viewer.output import Output
 from services.viewer.scene import Scene
 
@@ -68,13 +69,16 @@ def view_live(feed: LiveFeed, scene: Scene, out: Output, stop: threading.Event, 
     out.apply(scene.static_calls())
     feed.start()
     t_end = time.monotonic() + duration if duration else None
+    link = LinkWatch()  # says on /log/link when the state is stale or downsampled
     try:
         while not stop.is_set():
             if t_end is not None and time.monotonic() >= t_end:
                 break
             if count is not None and feed.stats.shown >= count:
                 break
+            out.apply(link.check(time.monotonic_ns()))
             for key, payload in feed.batch(batch):
+                link.seen(key, payload, time.monotonic_ns())
                 out.apply(scene.feed(key, payload))
                 feed.stats.shown += 1
                 if count is not None and feed.stats.shown >= count:
