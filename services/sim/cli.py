@@ -65,11 +65,29 @@ def build_engine(args: argparse.Namespace):
     return SimEngine(config, track, seed=args.seed, lidar=not args.no_lidar, faults=faults)
 
 
+def build_stack_loop(args: argparse.Namespace):
+    """`--driver stack`: the product's planner and control drive, on the services' own perception."""
+    from services.common.errors import InputError
+    from services.runtime import carconfig
+    from services.sim.closed_loop import DRIVEN, StackLoop
+    from services.sim.faults import FaultPlan
+
+    config = carconfig.load(args.config, carconfig.parse_set(args.set))
+    track = load_track(args.track, args.laps)
+    mission = args.mission or track.discipline
+    if mission not in DRIVEN:
+        raise InputError(f"--driver stack: mission {mission!r} is not driven by the stack yet ({', '.join(DRIVEN)})")
+    if args.no_lidar:
+        raise InputError("--driver stack needs the LiDAR: the planner drives on the SLAM map")
+    return StackLoop(config, track, mission, track.laps, seed=args.seed, faults=FaultPlan.parse(args.fault, args.seed))
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     from services.recorder.mcap_io import McapSink
     from services.sim.engine import to_records
 
-    engine = build_engine(args)
+    loop = build_stack_loop(args) if args.driver == "stack" else None
+    engine = loop.engine if loop is not None else build_engine(args)
     counts: Counter[str] = Counter()
     t0 = time.monotonic()
     next_report = t0 + 1.0
@@ -77,7 +95,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
             "seed": args.seed, "lidar": engine.lidar_enabled, "faults": ";".join(args.fault)}
     last_t = engine.epoch_ns
     with McapSink(args.output, compression=args.compression, metadata=meta) as sink:
-        for rec in to_records(engine):
+        for rec in (loop.records() if loop is not None else to_records(engine)):
             sink.write(rec)
             counts[rec.key] += 1
             last_t = max(last_t, rec.log_time)
@@ -95,7 +113,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     print(json.dumps({"output": args.output, "sim_s": round(sim_s, 3), "wall_s": round(wall, 3),
                       "realtime_factor": round(sim_s / wall, 2) if wall else None, "records": sum(counts.values()),
                       "done": bool(engine.scenario.done), "faults": engine.faults.counts,
-                      "keys": dict(sorted(counts.items()))}))
+                      "keys": dict(sorted(counts.items())),
+                      **({"mission": loop.result().summary()} if loop is not None else {})}))
     return 0
 
 
@@ -105,4 +124,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", required=True, help="MCAP file to write")
     p.add_argument("--compression", default="zstd", choices=["none", "lz4", "zstd"])
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--driver", choices=["truth", "stack"], default="truth",
+                   help="truth: the simulator's reference driver on its line (default); stack: the product's planner "
+                        "and control on the services' own perception, in-process (the services' outputs are "
+                        "recorded too, and the mission's figures printed)")
+    p.add_argument("--mission", choices=["acceleration", "skidpad", "autocross", "trackdrive"],
+                   help="the stack's mission (default: the track's discipline)")
     p.set_defaults(func=cmd_sim)

@@ -18,11 +18,18 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections import Counter, deque
+from collections.abc import Iterator
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
+from schemas import Message, decode, encode, keys
 from schemas.enums import ConeColour
+from services import registry
+from services.common.posebuffer import PoseBuffer
+from services.common.record import Record
 from services.control.actuation import CarModel, dv_requests, emergency_requests
 from services.control.as_state import AsState, AutonomousSystem
 from services.control.pursuit import PathFollower
@@ -30,6 +37,8 @@ from services.gateway.commands import DEFAULT_ALLOW_LIST, CommandEncoder
 from services.gateway.dbc_map import DEFAULT_DBC_PATHS, load_dbcs
 from services.planner.boundaries import midline, resample
 from services.planner.speed_profile import SpeedLimits, speed_profile
+from services.runtime.carconfig import CarConfig
+from services.runtime.core import SeqStamper, ServiceCore
 from services.sim.scenario import Scenario, TruthSample
 from services.sim.track import Track
 from services.sim.vehicle import Command, VehicleParams, VehicleState, kinematics_at
@@ -44,11 +53,123 @@ DRIVEN = ("acceleration", "autocross", "trackdrive")  # skidpad's figure eight: 
 
 @dataclass(frozen=True)
 class LoopParams:
-    view_m: float = 20.0
+    view_m: float = 20.0  # ideal perception: the cones within this range and angle are seen
     fov_deg: float = 75.0  # half angle
     stop_after_m: float = 18.0
     crossing_m: float = 3.0  # the car within this of the timing line's centre: a crossing
-    go_after_s: float = 5.0  # the rules' READY time before the go signal
+
+
+Pose = tuple[float, float, float, float]  # x, y, yaw of the body origin, v_x
+
+
+class Perception(Protocol):
+    """What the driving stack knows: its pose and the cones (in its own frame), and when its last state came."""
+
+    label: str
+    arrived_ns: int  # control time at which the newest state arrived (the watchdog's input)
+
+    def observe(self, t_ns: int, st: VehicleState) -> tuple[Pose | None, np.ndarray, np.ndarray]: ...
+
+
+class IdealPerception:
+    """The simulator's truth as the state, the true cones within view as the map, remembered once seen."""
+
+    label = "ideal (truth state, true cones in view)"
+
+    def __init__(self, track: Track, loop: LoopParams) -> None:
+        self.track, self.loop = track, loop
+        self.seen = np.zeros(len(track.cones_xy), bool)
+        self.arrived_ns = 0
+
+    def observe(self, t_ns: int, st: VehicleState) -> tuple[Pose | None, np.ndarray, np.ndarray]:
+        (x, y), (vx, _), _ = kinematics_at(st, (0.0, 0.0))
+        d = self.track.cones_xy - (x, y)
+        dist = np.hypot(d[:, 0], d[:, 1])
+        bearing = np.arctan2(d[:, 1], d[:, 0]) - st.yaw
+        ahead = np.abs(np.remainder(bearing + math.pi, 2 * math.pi) - math.pi) <= math.radians(self.loop.fov_deg)
+        self.seen |= (dist <= self.loop.view_m) & ahead
+        self.arrived_ns = t_ns
+        return (x, y, st.yaw, vx), self.track.cones_xy[self.seen], self.track.colours[self.seen]
+
+
+class StackPerception:
+    """The stack's own: where the car is on the SLAM map, as SLAM's last pose carried forward by the
+    estimator's odometry since (REP 105: map -> odom -> body; the estimator's enu position follows GNSS, whose
+    error wanders metres against the map), the estimator's state until SLAM has a pose; the SLAM map as the
+    cones. Fed by an `InProcessStack` on the simulator's raw streams."""
+
+    label = "stack (SLAM pose + estimator odometry, SLAM map; LiDAR, GNSS, IMU, CAN simulated)"
+
+    def __init__(self, stack: InProcessStack, epoch_ns: int) -> None:
+        self.stack, self.epoch_ns = stack, epoch_ns
+        self.arrived_ns = 0
+        self.states = PoseBuffer(horizon_s=3.0, max_extrapolation_s=0.25)
+        self._stamp: int | None = None
+
+    def observe(self, t_ns: int, st: VehicleState) -> tuple[Pose | None, np.ndarray, np.ndarray]:
+        state = self.stack.latest.get(keys.STATE.key())
+        cmap = self.stack.latest.get(keys.SLAM_MAP.key())
+        xy = cmap.xy if cmap is not None else np.zeros((0, 2))
+        colour = cmap.colour if cmap is not None else np.zeros(0, np.uint8)
+        if state is None:
+            return None, xy, colour
+        if state.header.stamp != self._stamp:
+            self._stamp, self.arrived_ns = state.header.stamp, t_ns
+            self.states.add(state.header.stamp, state.x[:3], state.x[3:6])
+        now = self.epoch_ns + t_ns
+        odom_now = self.states.at(now, "odom")
+        if odom_now is None:
+            return None, xy, colour
+        pose = self.stack.latest.get(keys.SLAM_POSE.key())
+        odom_then = self.states.at(pose.header.stamp, "odom") if pose is not None else None
+        if odom_then is None:  # no SLAM pose yet (or an old one): the estimator's own
+            enu = self.states.at(now, "enu")
+            base, rel = enu.pose, np.zeros(3)
+        else:
+            base, rel = np.asarray(pose.pose, float), _relative(odom_then.pose, odom_now.pose)
+        c, s = math.cos(base[2]), math.sin(base[2])
+        x, y = base[0] + c * rel[0] - s * rel[1], base[1] + s * rel[0] + c * rel[1]
+        return (x, y, base[2] + rel[2], float(state.x[3])), xy, colour
+
+
+def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """b in the frame of a (x, y, yaw)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return np.array([c * dx + s * dy, -s * dx + c * dy, b[2] - a[2]])
+
+
+class InProcessStack:
+    """The car's services in one process: each record goes to every core that subscribes to its key (never back
+    to the core that made it, as the nodes subscribe), their outputs in turn, first in first out: the live
+    system without transport delay, deterministic. `latest` holds the newest message of each key."""
+
+    def __init__(self, config: CarConfig, services: tuple[str, ...] = registry.DEFAULT_UP) -> None:
+        self.cores: list[tuple[str, ServiceCore]] = [(n, registry.build(n, config)[0]) for n in services]
+        self._subs: dict[str, list[tuple[str, ServiceCore]]] = {}
+        self.latest: dict[str, Message] = {}
+        self.outputs: Counter = Counter()
+
+    def _subscribers(self, key: str) -> list[tuple[str, ServiceCore]]:
+        subs = self._subs.get(key)
+        if subs is None:
+            subs = self._subs[key] = [(n, c) for n, c in self.cores if c.handler_for(key) is not None]
+        return subs
+
+    def feed(self, rec: Record) -> list[tuple[str, Message]]:
+        """One record through the services; every output it caused, in order."""
+        queue: deque[tuple[str, Message, str]] = deque([(rec.key, decode(rec.key, rec.payload), "")])
+        out: list[tuple[str, Message]] = []
+        while queue:
+            key, msg, source = queue.popleft()
+            self.latest[key] = msg
+            for name, core in self._subscribers(key):
+                if name != source:
+                    for okey, omsg in core.handle_safely(key, msg):
+                        self.outputs[okey] += 1
+                        out.append((okey, omsg))
+                        queue.append((okey, omsg, name))
+        return out
 
 
 class DvActuators:
@@ -85,9 +206,9 @@ class DvActuators:
 
 @dataclass
 class StackDriver:
-    """The product's driving stack on idealised perception (module doc); `scenario.commander`."""
+    """The product's driving stack on a `Perception` (module doc); the scenario's commander."""
 
-    track: Track
+    perception: Perception
     mission: str
     laps: int
     actuators: DvActuators
@@ -99,27 +220,30 @@ class StackDriver:
         self.follower = PathFollower()
         self.encoder = CommandEncoder(load_dbcs(DEFAULT_DBC_PATHS), DEFAULT_ALLOW_LIST)
         self.system = AutonomousSystem()
-        self.seen = np.zeros(len(self.track.cones_xy), bool)
         self._next_control = 0
         self._next_plan = 0
         self._command = Command(0.0, 0.0, 500.0)
         self.crossings = 0
         self._near_line = False
         self._finish_xy: np.ndarray | None = None
-        self.cross_track: list[float] = []
+        self._cones = (np.zeros((0, 2)), np.zeros(0))
         self.emergencies = 0
 
     def __call__(self, t_ns: int, st: VehicleState) -> Command:
         if t_ns < self._next_control:
             return self._command
         self._next_control += CONTROL_PERIOD_NS
-        (x, y), (vx, _), _ = kinematics_at(st, (0.0, 0.0))
-        self._perceive(x, y, st.yaw)
+        pose, *cones = self.perception.observe(t_ns, st)
+        self._cones = (cones[0], cones[1])
         sysm = self.system
+        if pose is None:  # no state yet: the system is not armed, the brakes hold
+            self._send({**emergency_requests(self.car), "DV_Status": {"DV_AS_State": float(int(sysm.state))}})
+            return self._command
+        x, y, yaw, vx = pose
         if sysm.state is AsState.OFF:
             sysm.arm(self.mission, t_ns)
-        sysm.on_state(t_ns, valid=True)
-        sysm.go(t_ns) if t_ns >= self.loop.go_after_s * 1e9 else None
+        sysm.on_state(self.perception.arrived_ns, valid=True)
+        sysm.go(t_ns)
         was = sysm.state
         sysm.check(t_ns)
         if sysm.state is AsState.EMERGENCY and was is not AsState.EMERGENCY:
@@ -127,27 +251,24 @@ class StackDriver:
         self._count_laps(x, y)
         if sysm.state is AsState.DRIVING and t_ns >= self._next_plan:
             self._next_plan = t_ns + PLAN_PERIOD_NS
-            self._plan(x, y, st.yaw, vx)
-        requests = self._requests(x, y, st.yaw, vx)
+            self._plan(x, y, yaw, vx)
+        requests = self._requests(x, y, yaw, vx)
         if self._finish_xy is not None and abs(vx) < 0.05:
             sysm.finished(t_ns, standstill=True)
-        requests["DV_Status"] = {"DV_AS_State": float(int(sysm.state))}
+        self._send({**requests, "DV_Status": {"DV_AS_State": float(int(sysm.state))}})
+        return self._command
+
+    def _send(self, requests: dict[str, dict[str, float]]) -> None:
+        """Each request through the gateway's command encoder (allow-list, counter, CRC) to the car's side."""
         for name, signals in requests.items():
             _, ident, data = self.encoder.encode({"bus": "vehicle", "message": name, "signals": signals})
             self.actuators.on_frame(ident, data)
         self._command = self.actuators.command()
-        return self._command
-
-    def _perceive(self, x: float, y: float, yaw: float) -> None:
-        d = self.track.cones_xy - (x, y)
-        dist = np.hypot(d[:, 0], d[:, 1])
-        bearing = np.arctan2(d[:, 1], d[:, 0]) - yaw
-        ahead = np.abs(np.remainder(bearing + math.pi, 2 * math.pi) - math.pi) <= math.radians(self.loop.fov_deg)
-        self.seen |= (dist <= self.loop.view_m) & ahead
 
     def _lines(self) -> list[np.ndarray]:
         """Centres of the seen big-orange pairs (the timing lines)."""
-        big = self.track.cones_xy[self.seen & (self.track.colours == ConeColour.BIG_ORANGE)]
+        xy, colour = self._cones
+        big = xy[colour == ConeColour.BIG_ORANGE]
         centres: list[list[np.ndarray]] = []
         for c in big:
             for group in centres:
@@ -168,8 +289,7 @@ class StackDriver:
         self._near_line = near is not None
 
     def _plan(self, x: float, y: float, yaw: float, vx: float) -> None:
-        xy = self.track.cones_xy[self.seen]
-        colour = self.track.colours[self.seen]
+        xy, colour = self._cones
         path = midline(xy, colour, np.array([x, y]), yaw)
         if len(path) < 2:
             return
@@ -222,55 +342,129 @@ def _distance_to_polyline(p: np.ndarray, poly: np.ndarray, closed: bool) -> floa
     return float(np.min(np.hypot(*(q - p).T)))
 
 
-def _hits(track: Track, st: VehicleState, hit: np.ndarray) -> None:
-    (x, y), _, _ = kinematics_at(st, (0.0, 0.0))
-    c, s = math.cos(st.yaw), math.sin(st.yaw)
-    d = track.cones_xy - (x, y)
-    lx, ly = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
-    rear, front, half = FOOTPRINT
-    hit |= (lx >= rear - CONE_RADIUS) & (lx <= front + CONE_RADIUS) & (np.abs(ly) <= half + CONE_RADIUS)
+class Score:
+    """The run's figures from the truth at the body origin (every sample given to `add`)."""
+
+    def __init__(self, track: Track) -> None:
+        self.track = track
+        self.hit = np.zeros(len(track.cones_xy), bool)
+        self.crossings: list[int] = []
+        self.errors: list[float] = []
+        self.peak = 0.0
+        self._last: tuple[float, float] | None = None
+        self._n = 0
+
+    def add(self, t_ns: int, x: float, y: float, yaw: float, vx: float, ay: float) -> None:
+        if self._last is not None and any(_crossed(line, self._last, (x, y)) for line in self.track.timing_lines):
+            self.crossings.append(t_ns)
+        self._last = (x, y)
+        self.peak = max(self.peak, abs(ay))
+        self._n += 1
+        if self._n % 2:
+            return
+        c, s = math.cos(yaw), math.sin(yaw)
+        d = self.track.cones_xy - (x, y)
+        lx, ly = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+        rear, front, half = FOOTPRINT
+        self.hit |= (lx >= rear - CONE_RADIUS) & (lx <= front + CONE_RADIUS) & (np.abs(ly) <= half + CONE_RADIUS)
+        if abs(vx) > 1.0:
+            self.errors.append(_distance_to_polyline(np.array([x, y]), self.track.centreline, self.track.closed))
+
+    def result(self, mission: str, driver: str, completed: bool, emergencies: int, t_s: float,
+               perception: str) -> LoopResult:
+        times = [(b - a) / 1e9 for a, b in itertools.pairwise(self.crossings)]
+        rmse = float(np.sqrt(np.mean(np.square(self.errors)))) if self.errors else math.nan
+        return LoopResult(mission, driver, completed, int(self.hit.sum()), emergencies, times, rmse, self.peak, t_s,
+                          perception)
+
+
+def _crossed(line, a: tuple[float, float], b: tuple[float, float]) -> bool:
+    if not line.signed_distance(*a) < 0.0 <= line.signed_distance(*b):
+        return False
+    along = -(b[0] - line.centre[0]) * math.sin(line.heading) + (b[1] - line.centre[1]) * math.cos(line.heading)
+    return abs(along) <= line.half_width
 
 
 def run_closed_loop(track: Track, mission: str, driver: str = "stack", laps: int | None = None,
-                    t_max_s: float = 900.0, loop: LoopParams | None = None,
-                    limits: SpeedLimits | None = None) -> LoopResult:
-    """One run; `driver`: "stack" (the product's) or "truth" (the simulator's reference driver on its line)."""
+                    t_max_s: float = 900.0, loop: LoopParams | None = None, limits: SpeedLimits | None = None,
+                    perception: str = "ideal", config: CarConfig | None = None, seed: int = 0) -> LoopResult:
+    """One run. `driver`: "stack" (the product's) or "truth" (the simulator's reference driver on its line);
+    `perception` (stack only): "ideal" (truth state and cones, physics alone: fast) or "stack" (the simulator's
+    sensors through the car's services in-process: gateway, ins, estimator, lidar, slam)."""
     if mission not in DRIVEN:
         raise ValueError(f"mission {mission!r}: the closed loop drives {', '.join(DRIVEN)} so far")
-    laps = track.laps if laps is None else laps
-    params = VehicleParams()
-    stack = None
-    if driver == "stack":
-        stack = StackDriver(track, mission, laps, DvActuators(params), limits=limits or SpeedLimits(),
-                            loop=loop or LoopParams())
-    elif driver != "truth":
+    if driver not in ("stack", "truth"):
         raise ValueError(f"driver {driver!r}: expected stack or truth")
-    sc = Scenario(track, laps, params, commander=stack)
-    hit = np.zeros(len(track.cones_xy), bool)
-    crossings: list[int] = []  # truth: the body origin over a timing line, forwards
+    if perception not in ("ideal", "stack"):
+        raise ValueError(f"perception {perception!r}: expected ideal or stack")
+    laps = track.laps if laps is None else laps
+    loop = loop or LoopParams()
+    params = VehicleParams()
+    score = Score(track)
+
+    def driver_for(seen: Perception) -> StackDriver:
+        return StackDriver(seen, mission, laps, DvActuators(params), limits=limits or SpeedLimits(), loop=loop)
+
+    if perception == "stack" and driver == "stack":
+        from services.runtime import carconfig
+
+        run = StackLoop(config or carconfig.load(), track, mission, laps, seed=seed, t_max_s=t_max_s, loop=loop,
+                        limits=limits)
+        for _ in run.records():
+            pass
+        return run.result()
+    stack_driver = driver_for(IdealPerception(track, loop)) if driver == "stack" else None
+    sc = Scenario(track, laps, params, commander=stack_driver)
     sample: TruthSample = sc.sample()
-    errors: list[float] = []
-    peak = 0.0
     k_max = round(t_max_s / sc.dt)
     while sc.k < k_max and not sample.done:
-        before = sample
         sample = sc.step()
-        if any(_crossed(line, before, sample) for line in track.timing_lines):
-            crossings.append(sample.t_ns)
-        if sc.k % 10 == 0:
-            _hits(track, sc.vehicle.state, hit)
-            if abs(sample.vx) > 1.0:
-                errors.append(_distance_to_polyline(np.array([sample.x, sample.y]), track.centreline, track.closed))
-        peak = max(peak, abs(sample.ay))
-    times = [(b - a) / 1e9 for a, b in itertools.pairwise(crossings)]
-    return LoopResult(mission, driver, bool(sample.done), int(hit.sum()), stack.emergencies if stack else 0,
-                      times, float(np.sqrt(np.mean(np.square(errors)))) if errors else math.nan, peak,
-                      sample.t_ns / 1e9, "ideal (truth state, true cones in view)" if stack else "truth")
+        if sc.k % 5 == 0:  # 200 Hz, the truth's rate in a recording
+            score.add(sample.t_ns, sample.x, sample.y, sample.yaw, sample.vx, sample.ay)
+    return score.result(mission, driver, bool(sample.done), stack_driver.emergencies if stack_driver else 0,
+                        sample.t_ns / 1e9, stack_driver.perception.label if stack_driver else "truth")
 
 
-def _crossed(line, a: TruthSample, b: TruthSample) -> bool:
-    da, db = line.signed_distance(a.x, a.y), line.signed_distance(b.x, b.y)
-    if not da < 0.0 <= db:
-        return False
-    along = -(b.x - line.centre[0]) * math.sin(line.heading) + (b.y - line.centre[1]) * math.cos(line.heading)
-    return abs(along) <= line.half_width
+class StackLoop:
+    """The closed loop on the stack's own perception around a SimEngine (`fsd sim --driver stack`): the
+    simulator's records, the services' outputs among them, and the mission's figures from the truth."""
+
+    def __init__(self, config: CarConfig, track: Track, mission: str, laps: int, seed: int = 0,
+                 faults: object = None, lidar: bool = True, t_max_s: float = 900.0, loop: LoopParams | None = None,
+                 limits: SpeedLimits | None = None) -> None:
+        from services.sim.engine import SimEngine
+
+        if mission not in DRIVEN:
+            raise ValueError(f"mission {mission!r}: the closed loop drives {', '.join(DRIVEN)} so far")
+        self.mission = mission
+        self.stack = InProcessStack(config)
+        self.engine = SimEngine(config, track, laps, seed=seed, lidar=lidar, faults=faults,  # type: ignore[arg-type]
+                                t_max_s=t_max_s, commander=self._command)
+        self.driver = StackDriver(StackPerception(self.stack, self.engine.epoch_ns), mission, laps,
+                                  DvActuators(VehicleParams()), limits=limits or SpeedLimits(),
+                                  loop=loop or LoopParams())
+        self.score = Score(track)
+
+    def _command(self, t_ns: int, st: VehicleState) -> Command:
+        return self.driver(t_ns, st)
+
+    def records(self) -> Iterator[Record]:
+        """What `fsd sim -o` writes, plus each service output (log time: the input's; seq per key)."""
+        from services.sim.engine import to_records
+
+        seq = SeqStamper()
+        truth_key = keys.TRUTH_STATE.key()
+        for rec in to_records(self.engine):
+            yield rec
+            if rec.key == truth_key:
+                ts = decode(rec.key, rec.payload)
+                self.score.add(rec.stamp, *ts.pose, float(ts.vel[0]), float(ts.accel[1]))
+                continue
+            for key, msg in self.stack.feed(rec):
+                seq.stamp(key, msg)
+                yield Record(key, encode(msg, key), msg.header.stamp, rec.log_time, msg.header.seq)
+
+    def result(self) -> LoopResult:
+        sc = self.engine.scenario
+        return self.score.result(self.mission, "stack", sc.done, self.driver.emergencies, sc.t_ns / 1e9,
+                                 self.driver.perception.label)

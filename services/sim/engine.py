@@ -29,7 +29,7 @@ from services.common.record import Record
 from services.common.timebase import NS_PER_S, SIM_EPOCH_NS
 from services.runtime.carconfig import CarConfig
 from services.sim.faults import FaultPlan
-from services.sim.scenario import Scenario, TruthSample
+from services.sim.scenario import Commander, Scenario, TruthSample
 from services.sim.sensors import Measurement, SensorSuite
 from services.sim.track import Track
 from services.sim.wire_vn300 import GnssAntennaFix
@@ -68,10 +68,11 @@ class DeviceClock:
 class SimEngine:
     def __init__(self, config: CarConfig, track: Track, laps: int | None = None, seed: int = 0,
                  lidar: bool = True, faults: FaultPlan | None = None, epoch_ns: int = SIM_EPOCH_NS,
-                 t_max_s: float = 900.0) -> None:
+                 t_max_s: float = 900.0, commander: Commander | None = None) -> None:
+        """`commander`: the car's own driver (services/sim/closed_loop.py), else the truth driver."""
         self.cfg, self.track, self.seed = config, track, seed
         self.epoch_ns = epoch_ns
-        self.scenario = Scenario(track, laps)
+        self.scenario = Scenario(track, laps, commander=commander)
         self.sensors = SensorSuite(config, seed)
         self.faults = faults or FaultPlan([], seed)
         lat, lon, alt = config.get("sim.origin_lla_deg", list, list(DEFAULT_ORIGIN_DEG))

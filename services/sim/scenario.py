@@ -18,6 +18,7 @@ from services.sim.track import Track
 from services.sim.vehicle import Command, Vehicle, VehicleParams, VehicleState, kinematics_at, state_at_pose
 
 STOPPED_SPEED = 0.05  # [m/s]
+Commander = Callable[[int, VehicleState], Command]  # (t_ns, the vehicle's state) -> the demand of this step
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,7 +55,7 @@ class Scenario:
         dt: float = 1e-3,
         limits: SpeedLimits | None = None,
         driver: DriverParams | None = None,
-        commander: Callable[[int, VehicleState], Command] | None = None,
+        commander: Commander | None = None,
     ) -> None:
         """`commander(t_ns, state)`: the car's own driver (the stack, services/sim/closed_loop.py) instead of the
         truth driver, which then only keeps the truth's progress along the driving line (laps, s)."""

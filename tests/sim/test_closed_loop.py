@@ -40,3 +40,39 @@ def test_the_car_side_decodes_the_frames_and_brakes_in_an_emergency():
     _, ident, data = enc.encode({"bus": "vehicle", "message": "DV_Status", "signals": {"DV_AS_State": 4}})
     act.on_frame(ident, data)
     assert act.command().brake_torque == p.brake_torque_max and act.command().drive_torque == 0.0
+
+
+def test_fsd_sim_driver_stack_on_its_own_perception(tmp_path, capsys):
+    """Acceleration on the services' own perception (gateway, ins, estimator, lidar, slam in-process): the car
+    finishes clean, and the recording holds the services' outputs beside the simulator's raw streams."""
+    import json
+
+    from schemas import keys
+    from services.cli.main import main
+    from services.recorder.mcap_io import read_records
+
+    out = tmp_path / "run.mcap"
+    assert main(["sim", "--track", "acceleration", "--driver", "stack", "--quiet", "-o", str(out)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    mission = report["mission"]
+    assert mission["completed"] and mission["cones_hit"] == 0 and mission["emergency_stops"] == 0
+    assert mission["mission"] == "acceleration" and mission["perception"].startswith("stack")
+    assert len(mission["lap_times_s"]) == 1 and 3.5 < mission["lap_times_s"][0] < 10.0
+    assert mission["cross_track_rmse_m"] < 0.25
+    counts = report["keys"]
+    assert counts[keys.STATE.key()] > 1000 and counts[keys.SLAM_MAP.key()] > 10 and counts[keys.CONES.key()] > 100
+    assert counts[keys.RAW_CAN.key(bus="vehicle")] > 0
+    states = [r for r in read_records(out, topics=[keys.STATE.key()])]
+    assert [r.seq for r in states] == list(range(len(states)))  # every output recorded, numbered
+
+
+@pytest.mark.parametrize("argv, problem", [
+    (["--track", "skidpad", "--driver", "stack"], "not driven by the stack yet"),
+    (["--track", "acceleration", "--driver", "stack", "--no-lidar"], "needs the LiDAR"),
+])
+def test_fsd_sim_driver_stack_refusals_are_one_line(tmp_path, capsys, argv, problem):
+    from services.cli.main import main
+
+    assert main(["sim", *argv, "--quiet", "-o", str(tmp_path / "x.mcap")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and problem in err[0]
