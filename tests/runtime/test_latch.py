@@ -122,8 +122,11 @@ def test_the_recorder_holds_latched_keys_that_no_service_subscribes_to(router: s
     pub = Node(_Once(), sessions[1], sources=[_source([(keys.ENU_REF.key(), _ref(7, lat=0.7))])], name="once")
     try:
         rec.start()
-        wait_for(lambda: sessions[1].liveliness().get(keys.ALIVE.format(service="recorder")).recv(), timeout=5,
-                 what="the recorder's liveliness")
+        def recorder_alive() -> bool:
+            replies = sessions[1].liveliness().get(keys.ALIVE.format(service="recorder"), timeout=1.0)
+            return any(r.ok is not None for r in replies)  # no token yet: no reply, the channel just closes
+
+        wait_for(recorder_alive, timeout=10, what="the recorder's liveliness")
         pub.start()
         wait_for(lambda: rec.received >= 1, timeout=5, what="the recorder received the publish")
         pub.stop()
