@@ -16,20 +16,11 @@ from services.ros2 import mapfile
 from services.ros2.bag_export import export_file
 from services.ros2.bag_import import import_bag
 from services.runtime.harness import drive as drive_core
+from tests.ros2.test_import import ROUND_TRIP_MAP
 
-FULL_MAP = """
-[topics."/fsd/sensor/imu"]
-sensor = "imu"
-[topics."/fsd/sensor/gnss1"]
-sensor = "gnss1"
-[topics."/fsd/sensor/gnss2"]
-sensor = "gnss2"
-[topics."/fsd/ref/enu"]
-sensor = "enu_ref"
+FULL_MAP = ROUND_TRIP_MAP.replace('[topics."/fsd/truth/state"]\nsensor = "truth"\n', "") + """
 [topics."/fsd/sensor/heading"]
 sensor = "heading"
-[topics."/fsd/sensor/correvit"]
-sensor = "correvit"
 [topics."/fsd/sensor/wheels"]
 sensor = "wheels"
 [topics."/fsd/sensor/steering"]
