@@ -5,7 +5,9 @@ encoded to LEGACY packets first; the timed part is the core's handling of one sw
 scan assembly, clock mapping, motion correction (true states fed beforehand), ground removal, clustering, cone
 check, colour and position. The baseline runs the same core on the same packets with the clustering replaced
 by a scipy cKDTree single-linkage (DBSCAN with min_samples = 1) at the same radius. Odometry (kiss-icp) is
-timed separately. Prints p50 / p95 in ms for 64x1024 and 64x2048 (JSON lines with --json).
+timed separately. Prints p50 / p95 in ms for 64x1024 and 64x2048 (JSON lines with --json): wall time, and the
+process's CPU time of the same sweeps (`packets_to_cones_cpu_ms`; on a shared machine the wall time also counts
+the time this process waited for the core).
 """
 
 from __future__ import annotations
@@ -73,7 +75,8 @@ def make_sweeps(mode: str, sweeps: int, speed: float) -> tuple[LidarSim, list[li
 
 
 def time_core(sim: LidarSim, sweeps: list[list[m.RawPacket]], states: list, method: str,
-              odometry: bool) -> tuple[list[float], int]:
+              odometry: bool, cpu_ms: list[float] | None = None) -> tuple[list[float], int]:
+    """Wall ms per sweep (and the CPU ms into `cpu_ms`), cones in all timed sweeps."""
     cfg = load()
     s = from_config(cfg, motion="truth", odometry=OdometryParams(enabled=odometry))
     s = replace(s, pipeline=replace(s.pipeline, cluster=replace(s.pipeline.cluster, method=method)))
@@ -82,13 +85,15 @@ def time_core(sim: LidarSim, sweeps: list[list[m.RawPacket]], states: list, meth
         core.handle(TK, st)
     ms, cones = [], 0
     for k, packets in enumerate(sweeps):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = []
         for p in packets:
             out.extend(core.handle(LK, p))
-        dt = (time.perf_counter() - t) * 1e3
+        dt, dc = (time.perf_counter() - t) * 1e3, (time.process_time() - c) * 1e3
         if k:  # the first sweep warms caches up
             ms.append(dt)
+            if cpu_ms is not None:
+                cpu_ms.append(dc)
             cones += sum(len(msg.xy) for key, msg in out if key == keys.CONES.key())
     return ms, cones
 
@@ -106,20 +111,23 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.sweeps < 2:
         p.error("--sweeps must be >= 2")
-    cpu = pin_one_core()
+    core_id = pin_one_core()
     for mode in a.modes:
         sim, sweeps, states = make_sweeps(mode, a.sweeps, a.speed)
-        grid, n_grid = time_core(sim, sweeps, states, "grid", False)
+        cpu: list[float] = []
+        grid, n_grid = time_core(sim, sweeps, states, "grid", False, cpu)
         kd, n_kd = time_core(sim, sweeps, states, "kdtree", False)
         odo, _ = time_core(sim, sweeps, states, "grid", True)
-        row = {"mode": mode, "sweeps": a.sweeps, "cpu": cpu, "packets_to_cones": _stats(grid),
+        row = {"mode": mode, "sweeps": a.sweeps, "cpu": core_id, "packets_to_cones": _stats(grid),
+               "packets_to_cones_cpu_ms": _stats(cpu),
                "baseline_kdtree_clustering": _stats(kd), "with_kiss_icp_odometry": _stats(odo),
                "cones_per_scan": round(n_grid / a.sweeps, 1), "cones_per_scan_baseline": round(n_kd / a.sweeps, 1)}
         if a.json:
             print(json.dumps(row))
         else:
             print(f"{mode}: packets->cones p50 {row['packets_to_cones']['p50_ms']} ms, p95 "
-                  f"{row['packets_to_cones']['p95_ms']} ms | cKDTree baseline p50 "
+                  f"{row['packets_to_cones']['p95_ms']} ms (CPU time p50 {row['packets_to_cones_cpu_ms']['p50_ms']} / "
+                  f"p95 {row['packets_to_cones_cpu_ms']['p95_ms']} ms) | cKDTree baseline p50 "
                   f"{row['baseline_kdtree_clustering']['p50_ms']} / p95 {row['baseline_kdtree_clustering']['p95_ms']}"
                   f" ms | + kiss-icp p50 {row['with_kiss_icp_odometry']['p50_ms']} ms | cones/scan "
                   f"{row['cones_per_scan']} (baseline {row['cones_per_scan_baseline']})")

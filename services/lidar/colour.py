@@ -60,6 +60,14 @@ def classify(params: ColourParams, label: np.ndarray, n_clusters: int, height: n
              reflectivity: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points (label in 0..K-1, height above ground, reflectivity) -> colour codes (K,) u1, confidence (K,)
     f4, and the posterior of BIG_ORANGE's size (K,) (used for the axis correction)."""
+    scores, n = class_scores(params, label, n_clusters, height, reflectivity)
+    return decide(params, scores, n)
+
+
+def class_scores(params: ColourParams, label: np.ndarray, n_clusters: int, height: np.ndarray,
+                 reflectivity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per cluster: the tempered log-likelihood of each class (K, C) and the point count (K,); scores of
+    several scans of one cone add up (services.lidar.tracks)."""
     q = np.log(np.maximum(reflectivity.astype(np.float64), 1.0))
     h = height.astype(np.float64)
     k = len(params.classes)
@@ -80,15 +88,19 @@ def classify(params: ColourParams, label: np.ndarray, n_clusters: int, height: n
         scores[:, j] = np.bincount(label, weights=np.log(total), minlength=n_clusters)
     n = np.bincount(label, minlength=n_clusters).astype(np.float64)
     temper = np.minimum(1.0, params.effective_points / np.maximum(n, 1.0))
-    z = scores * temper[:, None]
-    z -= z.max(axis=1, keepdims=True)
+    return scores * temper[:, None], n
+
+
+def decide(params: ColourParams, scores: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Class scores (K, C) and point counts (K,) -> codes, confidence and P(big) as `classify` returns them."""
+    z = scores - scores.max(axis=1, keepdims=True) if len(scores) else scores
     post = np.exp(z)
-    post /= post.sum(axis=1, keepdims=True)
+    post /= np.maximum(post.sum(axis=1, keepdims=True), 1e-300)
     best = post.argmax(axis=1)
-    conf = post[np.arange(n_clusters), best]
+    conf = post[np.arange(len(post)), best]
     codes = np.array([c.code for c in params.classes], dtype=np.uint8)[best]
     unknown = (conf < params.min_confidence) | (n < params.min_points)
     codes[unknown] = ConeColour.UNKNOWN
     big_j = [j for j, c in enumerate(params.classes) if c.height > SMALL.height + 0.05]
-    p_big = post[:, big_j].sum(axis=1) if big_j else np.zeros(n_clusters)
+    p_big = post[:, big_j].sum(axis=1) if big_j else np.zeros(len(post))
     return codes, conf.astype(np.float32), p_big

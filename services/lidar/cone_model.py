@@ -35,11 +35,13 @@ class ConeCheck:
     """Limits of the cone model check. Heights are above the local ground estimate."""
 
     max_radius_m: float = 0.30  # farthest point from the cluster centroid (xy)
-    min_top_m: float = 0.08  # the highest point must clear ground noise
+    # the highest point must clear ground noise; 15-20 m away often only the wide base is hit (the upper body
+    # is narrower than a column's spacing), so this sits just above the ground band (was 0.08: recall 0.90 there)
+    min_top_m: float = 0.05
     max_top_m: float = 0.65
     max_bottom_m: float = 0.35  # a cone stands on the ground
     min_points: int = 1
-    min_fraction: float = 0.25  # of the expected count for a small cone
+    min_fraction: float = 0.15  # of the expected count for a small cone (partly hidden cones; was 0.25)
     max_fraction: float = 4.0  # of the expected count for a big cone (plus `max_extra`)
     max_extra: int = 12
 

@@ -7,8 +7,9 @@ correction, per `settings.motion`). A scan is complete when its window's last co
 newer frame starts, if that packet was lost). Its stamp is the time of its newest column on the global base
 (`timing.ClockMap`); cones are in body at that stamp. With motion correction, a complete scan waits
 (`services.runtime.align`, bounded by `settings.align`) until a state at or after that stamp has arrived, then
-is processed: a late state is waited for, not extrapolated, so the cones are the same live and offline. Bad input
-is rejected and counted, never raised.
+is processed: a late state is waited for, not extrapolated, so the cones are the same live and offline. A cone's
+colour is its track's over scans (`services.lidar.tracks`, in odom with the scan's pose; without a state the
+scan's own). Bad input is rejected and counted, never raised.
 Packets before the metadata (a replay or a live start: the sensor's UDP packets overtake the metadata message)
 are held, up to `settings.metadata_wait_packets` (details `metadata_wait.held`), and handled in arrival order
 once it arrives (counted `metadata_wait.released`); only a packet pushed out of a full hold is an error.
@@ -28,6 +29,7 @@ import numpy as np
 from schemas import Header, Message, keys
 from schemas import messages as m
 from services.common.posebuffer import PoseBuffer
+from services.lidar.colour import decide
 from services.lidar.motion import ColumnMotion, column_motion
 from services.lidar.odometry import KissOdometry
 from services.lidar.ouster_meta import MetadataError, SensorInfo
@@ -36,6 +38,7 @@ from services.lidar.ouster_scan import LidarScan, ScanAssembler
 from services.lidar.pipeline import ConePipeline, ScanCones
 from services.lidar.settings import LidarSettings
 from services.lidar.timing import ClockMap
+from services.lidar.tracks import ConeTracks
 from services.runtime.align import Batch, StampAligner
 from services.runtime.core import Output, ServiceCore
 
@@ -97,6 +100,7 @@ class LidarCore(ServiceCore):
         self._meta_text, self.info, self.format = text, info, fmt
         self.assembler = ScanAssembler(info)
         self.pipeline = ConePipeline(info, s.mount_xyz, s.mount_rotation, s.ground_z, s.pipeline)
+        self.tracks = ConeTracks(s.tracks, len(s.pipeline.colour.classes), s.pipeline.colour.effective_points)
         # the frame's last column in time order: the window's end, or the frame's when the window wraps past 0
         # (896..127: a frame holds 0..127, then 896..1023)
         c0, c1 = info.column_window
@@ -166,10 +170,11 @@ class LidarCore(ServiceCore):
         except PacketError as e:
             self.reject("bad_packet", str(e))
             return ()
-        if block.valid.any():
+        valid = block.valid.any()
+        if valid:
             self.clock.observe(msg.header.stamp, int(block.timestamp[block.valid].max()))
         scans = self.assembler.add(block)
-        if block.valid.any() and np.any(block.measurement_id[block.valid] == self._last_col):
+        if valid and self._last_col in block.measurement_id[block.valid]:
             last = self.assembler.flush()
             if last is not None:
                 scans.append(last)
@@ -225,7 +230,9 @@ class LidarCore(ServiceCore):
         res = self.pipeline.process(scan.range, scan.reflectivity, self._motion(times, t_ref))
         self.scans += 1
         self.last_cones = len(res.xy)
-        out: list[Output] = [(CONES_KEY, self._cones_msg(res, t_ref))]
+        colour, confidence = self._track_colour(res, t_ref)
+        out: list[Output] = [(CONES_KEY, m.Cones(header=Header(t_ref, frame="body"), xy=res.xy, cov=res.cov,
+                                                 colour=colour, colour_confidence=confidence, points=res.points))]
         if s.obstacles_every > 0:
             out.append((OBSTACLES_KEY, self._obstacles_msg(res, times, t_ref)))
         if self._odo is not None:
@@ -237,10 +244,21 @@ class LidarCore(ServiceCore):
             self._odo_prev = t_ref
         return out
 
-    @staticmethod
-    def _cones_msg(res: ScanCones, stamp: int) -> m.Cones:
-        return m.Cones(header=Header(stamp, frame="body"), xy=res.xy, cov=res.cov, colour=res.colour,
-                       colour_confidence=res.confidence, points=res.points)
+    def _track_colour(self, res: ScanCones, t_ref: int) -> tuple[np.ndarray, np.ndarray]:
+        """The cones' colour and confidence from their tracks (services.lidar.tracks), or this scan's alone
+        without tracking or without the scan's odom pose."""
+        if not self.settings.tracks.enabled or self.settings.motion == "none" or len(res.xy) == 0:
+            return res.colour, res.confidence
+        pose = self.poses.poses(np.array([t_ref]), frame="odom")
+        if pose is None:
+            self.counts["tracks_skipped"] += 1
+            return res.colour, res.confidence
+        x, y, th = pose[0]
+        c, s = np.cos(th), np.sin(th)
+        odom = np.column_stack([x + c * res.xy[:, 0] - s * res.xy[:, 1], y + s * res.xy[:, 0] + c * res.xy[:, 1]])
+        scores, n, _ = self.tracks.update(odom, res.scores, res.points.astype(np.float64))
+        codes, conf, _ = decide(self.settings.pipeline.colour, scores, n)
+        return codes, conf
 
     def _obstacles_msg(self, res: ScanCones, times: np.ndarray, stamp: int) -> m.PointCloud:
         k = slice(None, None, self.settings.obstacles_every)
@@ -255,6 +273,7 @@ class LidarCore(ServiceCore):
             d |= {"align.waiting": float(len(self.align)), "align.waited": float(self.align.waited)}
         if self.info is not None:
             d.update({f"scan.{k}": float(v) for k, v in self.assembler.counters.items()})
+            d["tracks"] = float(len(self.tracks))
         if self._held:
             d["metadata_wait.held"] = float(len(self._held))
         if self.clock.ready:

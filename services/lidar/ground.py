@@ -66,7 +66,7 @@ def segment_ground(p: GroundParams, z: np.ndarray, bins: np.ndarray, plane_z: fl
                    sensor_xy: np.ndarray) -> tuple[np.ndarray, GroundGrid]:
     """Points' z and bin index (from `bin_index`) -> (ground mask, grid of levels)."""
     nb = p.sectors * p.bins
-    zmin = np.full(nb, np.inf)
+    zmin = np.full(nb, np.inf, dtype=z.dtype)  # the dtype of z: ufunc.at's fast path (~30x) needs no casting
     np.minimum.at(zmin, bins, z)
     near = z < zmin[bins] + p.band_m
     cnt = np.bincount(bins[near], minlength=nb)

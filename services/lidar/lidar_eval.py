@@ -14,9 +14,9 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from schemas import SchemaError, decode, keys
+from services.lidar.tracks import match
 
 BINS = ((0.0, 5.0), (5.0, 10.0), (10.0, 15.0), (15.0, 20.0), (20.0, 30.0))
 MAX_RANGE = BINS[-1][1]
@@ -24,21 +24,6 @@ MAX_RANGE = BINS[-1][1]
 
 def _bin_names() -> list[str]:
     return [f"{lo:g}-{hi:g}" for lo, hi in BINS]
-
-
-def match(det: np.ndarray, truth: np.ndarray, gate_m: float) -> list[tuple[int, int, float]]:
-    """Greedy one-to-one matching, nearest pairs first: (detection, truth, distance)."""
-    if len(det) == 0 or len(truth) == 0:
-        return []
-    pairs = cKDTree(det).sparse_distance_matrix(cKDTree(truth), gate_m, output_type="ndarray")
-    order = np.lexsort((pairs["j"], pairs["i"], pairs["v"]))
-    used_d, used_t, out = set(), set(), []
-    for i, j, v in pairs[order].tolist():
-        if i not in used_d and j not in used_t:
-            used_d.add(i)
-            used_t.add(j)
-            out.append((i, j, v))
-    return out
 
 
 def _pose_interp(states: np.ndarray, t: int) -> np.ndarray | None:

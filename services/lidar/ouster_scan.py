@@ -66,13 +66,17 @@ class LidarScan:
 
 
 class ScanAssembler:
-    """Feed ColumnBlocks with `add`; it returns the scans that they finished. `flush` ends the last one."""
+    """Feed ColumnBlocks with `add`; it returns the scans that they finished. `flush` ends the last one.
+
+    A frame's blocks are kept as they come and copied into the scan once, when it finishes (one vectorised
+    gather per field instead of one per packet); a repeated column keeps its first arrival."""
 
     def __init__(self, info: SensorInfo) -> None:
         self.h, self.w = info.pixels_per_column, info.columns_per_frame
         self.expected = info.window_mask()
         self.counters: Counter[str] = Counter(dict.fromkeys(COUNTER_KEYS, 0))
-        self._scan: LidarScan | None = None
+        self._frame: int | None = None
+        self._blocks: list[ColumnBlock] = []
 
     def add(self, block: ColumnBlock) -> list[LidarScan]:
         self.counters["packets"] += 1
@@ -83,60 +87,29 @@ class ScanAssembler:
             raise ValueError(f"block has {block.range.shape[0]} pixels per column, assembler expects {self.h}")
         done: list[LidarScan] = []
         fid = block.frame_id
-        if self._scan is not None and fid != self._scan.frame_id:
-            behind = (self._scan.frame_id - fid) % 65536
+        if self._frame is not None and fid != self._frame:
+            behind = (self._frame - fid) % 65536
             if behind <= STALE_WINDOW:
                 self.counters["stale_packets"] += 1
                 return []
             if behind < 32768:  # far behind: the sensor restarted its frame counter
                 self.counters["frame_restarts"] += 1
             done.append(self._finish())
-        if self._scan is None:
-            self._scan = LidarScan.empty(fid, self.h, self.w, self.expected)
-        self._fill(block)
+        self._frame = fid
+        in_range = block.measurement_id < self.w
+        self.counters["invalid_columns"] += int(len(block.valid) - np.count_nonzero(block.valid))
+        self.counters["bad_measurement_id"] += int(np.count_nonzero(block.valid & ~in_range))
+        self._blocks.append(block)
         return done
 
     def flush(self) -> LidarScan | None:
-        return self._finish() if self._scan is not None else None
-
-    def _fill(self, block: ColumnBlock) -> None:
-        scan = self._scan
-        assert scan is not None
-        mid = block.measurement_id.astype(np.int64)
-        in_range = mid < self.w
-        self.counters["invalid_columns"] += int((~block.valid).sum())
-        self.counters["bad_measurement_id"] += int((block.valid & ~in_range).sum())
-        take = block.valid & in_range
-        if not take.any():
-            return
-        fresh = take.copy()
-        fresh[take] = ~scan.valid[mid[take]]
-        # a column id repeated inside one packet is also a duplicate
-        _, first = np.unique(mid[fresh], return_index=True)
-        keep = np.zeros_like(fresh)
-        keep[np.flatnonzero(fresh)[first]] = True
-        dups = int(take.sum() - keep.sum())
-        self.counters["duplicate_columns"] += dups
-        if not keep.any():
-            self.counters["duplicate_packets"] += 1
-            return
-        cols, m = np.flatnonzero(keep), mid[keep]
-        scan.range[:, m] = block.range[:, cols]
-        scan.reflectivity[:, m] = block.reflectivity[:, cols]
-        if block.signal is not None:
-            scan.signal[:, m] = block.signal[:, cols]
-        scan.near_ir[:, m] = block.near_ir[:, cols]
-        if block.range2 is not None:
-            _fill_second(scan, block, m, cols)
-        scan.timestamp[m] = block.timestamp[cols]
-        scan.encoder[m] = block.encoder[cols]
-        scan.status[m] = block.status[cols]
-        scan.valid[m] = True
+        return self._finish() if self._frame is not None else None
 
     def _finish(self) -> LidarScan:
-        scan = self._scan
-        assert scan is not None
-        self._scan = None
+        assert self._frame is not None
+        scan = LidarScan.empty(self._frame, self.h, self.w, self.expected)
+        blocks, self._blocks, self._frame = self._blocks, [], None
+        self._fill(scan, blocks)
         missing = scan.missing_columns
         self.counters["scans"] += 1
         self.counters["missing_columns"] += missing
@@ -144,14 +117,40 @@ class ScanAssembler:
             self.counters["incomplete_scans"] += 1
         return scan
 
+    def _fill(self, scan: LidarScan, blocks: list[ColumnBlock]) -> None:
+        """Copy every block's valid, first-seen columns into the scan and count the duplicates."""
+        mid = np.concatenate([b.measurement_id for b in blocks]).astype(np.int64)
+        valid = np.concatenate([b.valid for b in blocks])
+        packet = np.repeat(np.arange(len(blocks)), [len(b.valid) for b in blocks])
+        take = valid & (mid < self.w)
+        taken = np.flatnonzero(take)
+        _, first = np.unique(mid[taken], return_index=True)  # the first arrival of each column
+        cols = taken[np.sort(first)]
+        self.counters["duplicate_columns"] += int(len(taken) - len(cols))
+        n_take = np.bincount(packet[taken], minlength=len(blocks))
+        n_keep = np.bincount(packet[cols], minlength=len(blocks))
+        self.counters["duplicate_packets"] += int(((n_take > 0) & (n_keep == 0)).sum())
+        if len(cols) == 0:
+            return
+        m = mid[cols]
+        # the usual frame: every column once, in order (a run of columns): one concatenation straight into place
+        run = len(cols) == len(mid) and int(m[-1]) - int(m[0]) == len(m) - 1 and bool(np.all(np.diff(m) == 1))
 
-def _fill_second(scan: LidarScan, block: ColumnBlock, m: np.ndarray, cols: np.ndarray) -> None:
-    """Copy a dual block's second return (columns `cols` into scan columns `m`), creating the arrays at first."""
-    assert block.range2 is not None and block.reflectivity2 is not None and block.signal2 is not None
-    if scan.range2 is None or scan.reflectivity2 is None or scan.signal2 is None:
-        shape = scan.range.shape
-        scan.range2, scan.reflectivity2, scan.signal2 = (
-            np.zeros(shape, np.uint32), np.zeros(shape, np.uint16), np.zeros(shape, np.uint16))
-    scan.range2[:, m] = block.range2[:, cols]
-    scan.reflectivity2[:, m] = block.reflectivity2[:, cols]
-    scan.signal2[:, m] = block.signal2[:, cols]
+        def put(target: np.ndarray, field: str) -> None:
+            parts = [getattr(b, field) for b in blocks]
+            if run:
+                np.concatenate(parts, axis=-1, out=target[..., int(m[0]):int(m[-1]) + 1])
+            else:
+                target[..., m] = np.concatenate(parts, axis=-1)[..., cols]
+
+        for name in ("range", "reflectivity", "near_ir", "timestamp", "encoder", "status"):
+            put(getattr(scan, name), name)
+        if blocks[0].signal is not None:
+            put(scan.signal, "signal")
+        if blocks[0].range2 is not None:
+            shape = scan.range.shape
+            scan.range2, scan.reflectivity2, scan.signal2 = (
+                np.zeros(shape, np.uint32), np.zeros(shape, np.uint16), np.zeros(shape, np.uint16))
+            for name in ("range2", "reflectivity2", "signal2"):
+                put(getattr(scan, name), name)
+        scan.valid[m] = True

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.lidar.cluster import ClusterParams, grid_cells, grid_clusters, kdtree_clusters
-from services.lidar.colour import ColourParams, classify
+from services.lidar.colour import ColourParams, class_scores, decide
 from services.lidar.cone_model import ConeCheck, PositionNoise, axis_offsets, check_clusters, position_covariance
 from services.lidar.ground import GroundParams, bin_index, segment_ground
 from services.lidar.motion import ColumnMotion
@@ -47,6 +47,7 @@ class ScanCones:
     colour: np.ndarray  # (K,) u1
     confidence: np.ndarray  # (K,) f4
     points: np.ndarray  # (K,) u2
+    scores: np.ndarray  # (K, C) tempered class log-likelihoods of this scan (colour.class_scores)
     obstacles: np.ndarray  # (M, 3) non-ground points in body (motion corrected)
     obstacle_refl: np.ndarray  # (M,)
     obstacle_ring: np.ndarray  # (M,)
@@ -157,12 +158,12 @@ class ConePipeline:
         centroid = np.column_stack([sx / n, sy / n])
         level = grid.level_at(centroid)
         h = pts[:, 2] - level[lab]
-        radius = np.zeros(k)
-        np.maximum.at(radius, lab, np.hypot(*(pts[:, :2] - centroid[lab]).T))
-        top = np.full(k, -np.inf)
-        np.maximum.at(top, lab, h)
-        bottom = np.full(k, np.inf)
-        np.minimum.at(bottom, lab, h)
+        # per cluster extrema by one sort + reduceat (np.maximum.at is ~10x slower); every label has points
+        order = np.argsort(lab, kind="stable")
+        starts = np.concatenate([[0], np.cumsum(n[:-1])]).astype(np.intp)
+        radius = np.maximum.reduceat(np.hypot(*(pts[:, :2] - centroid[lab]).T)[order], starts)
+        top = np.maximum.reduceat(h[order], starts)
+        bottom = np.minimum.reduceat(h[order], starts)
         n_cols = np.bincount(np.unique(lab * self.w + col) // self.w, minlength=k)
         dist = np.hypot(*(centroid - self.sensor_xy).T)
         ok = check_clusters(p.check, n, dist, radius, top, bottom, self.d_az, self.d_el)
@@ -174,7 +175,8 @@ class ConePipeline:
         sel = remap[lab] >= 0
         lab2 = remap[lab[sel]]
         kk = keep.size
-        codes, conf, p_big = classify(p.colour, lab2, kk, h[sel], refl[sel])
+        scores, n_sel = class_scores(p.colour, lab2, kk, h[sel], refl[sel])
+        codes, conf, p_big = decide(p.colour, scores, n_sel)
         # axis correction: each point pushed away from the sensor by pi/4 r(h), then the mean
         q = pts[sel, :2]
         ray = q - self.sensor_xy
@@ -185,9 +187,10 @@ class ConePipeline:
         xy = np.column_stack([cx / nk, cy / nk])
         cov = position_covariance(xy, self.sensor_xy, nk, n_cols[keep], self.d_az, p.noise)
         return ScanCones(xy=xy, cov=cov, colour=codes, confidence=conf,
-                         points=np.minimum(nk, 65535).astype(np.uint16), **obstacles)
+                         points=np.minimum(nk, 65535).astype(np.uint16), scores=scores, **obstacles)
 
 
 def _empty(**obstacles: object) -> ScanCones:
     return ScanCones(xy=np.zeros((0, 2)), cov=np.zeros((0, 2, 2)), colour=np.zeros(0, np.uint8),
-                     confidence=np.zeros(0, np.float32), points=np.zeros(0, np.uint16), **obstacles)
+                     confidence=np.zeros(0, np.float32), points=np.zeros(0, np.uint16), scores=np.zeros((0, 0)),
+                     **obstacles)

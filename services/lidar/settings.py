@@ -25,6 +25,20 @@ T = TypeVar("T")
 SECTION = "services.lidar"
 
 
+@dataclass(frozen=True)
+class TrackParams:
+    """[services.lidar.tracks]: colour evidence carried over scans per cone (services.lidar.tracks)."""
+
+    enabled: bool = True  # needs motion != "none" (the odom pose of each scan)
+    gate_m: float = 0.4  # a cone within this of a track's last position (odom) is that track's
+    max_missed: int = 10  # scans without a match before a track ends
+    max_evidence: float = 40.0  # effective points a track's summed scores are tempered to
+
+    def __post_init__(self) -> None:
+        if not (self.gate_m > 0 and self.max_missed >= 1 and self.max_evidence > 0):
+            raise ValueError(f"bad track parameters {self}")
+
+
 @dataclass(frozen=True, eq=False)
 class LidarSettings:
     mount_xyz: np.ndarray
@@ -34,6 +48,7 @@ class LidarSettings:
     clock: ClockParams = field(default_factory=ClockParams)
     odometry: OdometryParams = field(default_factory=OdometryParams)
     align: AlignParams = field(default_factory=AlignParams)  # how long a scan may wait for its state
+    tracks: TrackParams = field(default_factory=TrackParams)
     motion: str = "state"
     metadata_path: Path | None = None
     obstacles_every: int = 4  # publish every n-th non-ground point on LIDAR_OBSTACLES (0: none)
@@ -51,7 +66,7 @@ class LidarSettings:
 
 # the keys of [services.lidar] itself (its tables are checked by their own loaders)
 KEYS = ("motion", "metadata", "metadata_wait_packets", "udp", "max_range_m", "obstacles_every", "min_columns",
-        "clock", "colour", "ground", "cluster", "check", "noise", "odometry", "align")
+        "clock", "colour", "ground", "cluster", "check", "noise", "odometry", "align", "tracks")
 
 
 def _params(cfg: CarConfig, key: str, cls: type[T]) -> T:
@@ -61,6 +76,7 @@ def _params(cfg: CarConfig, key: str, cls: type[T]) -> T:
 def from_config(cfg: CarConfig, **overrides: object) -> LidarSettings:
     """[services.lidar] keys: motion, metadata, metadata_wait_packets, obstacles_every, min_columns, clock (mode,
     window_s, min_latency_ms; with mode "fixed" also offset_s, drift_ppm, ref_gps_s), odometry (enabled, voxel_m, ...),
+    tracks (TrackParams: enabled, gate_m, max_missed, max_evidence),
     and the pipeline tables ground, cluster, check, noise (PositionNoise: range_std_m, ...), colour (blue,
     yellow, orange, white, black reflectivities; sigma_log, min_confidence, ...).
 
@@ -102,13 +118,14 @@ def from_config(cfg: CarConfig, **overrides: object) -> LidarSettings:
         noise=_params(cfg, "noise", PositionNoise),
         colour=colour)
     odo = _params(cfg, "odometry", OdometryParams)
+    tracks = _params(cfg, "tracks", TrackParams)
     try:
         align = _params(cfg, "align", AlignParams)
     except AlignError as e:
         raise ConfigError(f"{SECTION}.align", str(e)) from None
     meta = s.get("metadata", "")
     kwargs: dict = dict(mount_xyz=m.xyz.copy(), mount_rotation=m.rotation.copy(), ground_z=ground_z,
-                        pipeline=pipe, clock=clock, odometry=odo, align=align,
+                        pipeline=pipe, clock=clock, odometry=odo, align=align, tracks=tracks,
                         motion=cfg.get(f"{SECTION}.motion", str, "state"),
                         metadata_path=cfg.resolve_path(f"{SECTION}.metadata") if meta else None,
                         obstacles_every=cfg.get(f"{SECTION}.obstacles_every", int, 4),

@@ -14,7 +14,7 @@ from services.lidar.core import LidarCore
 from services.lidar.lidar_eval import evaluate_lidar
 from services.lidar.motion import relative_pose
 from services.lidar.odometry import OdometryParams
-from services.lidar.settings import from_config
+from services.lidar.settings import TrackParams, from_config
 from services.runtime.carconfig import load
 from services.runtime.harness import drive
 
@@ -56,6 +56,19 @@ def test_autocross_detection_meets_targets(cfg, autocross):
     assert min(c["0-5"], c["5-10"]) >= 0.95
     assert f["position_error_m"]["median"] < 0.05 and f["position_error_m"]["p95"] < 0.12
     assert core.counts["rejected"] == 0 and core.counts["motion_uncorrected"] == 0
+
+
+def test_cones_at_range_recall_and_tracked_colour(cfg, autocross):
+    """10-20 m a cone spans 1-2 rings: one scan's colour is mostly UNKNOWN there; the tracks' is right."""
+    f = figures(run(cfg, autocross.records, motion="truth")[1], autocross, cfg)
+    r, c = f["recall_by_range"], f["colour_accuracy_by_range"]
+    assert f["true_cones_by_range"]["15-20"] > 90
+    assert r["10-15"] >= 0.98 and r["15-20"] >= 0.92  # 0.99, 0.94 (0.97, 0.86 with the old check limits)
+    assert c["10-15"] >= 0.95 and c["15-20"] >= 0.93  # 0.97, 0.96
+    assert f["precision"] >= 0.99
+    tracks = TrackParams(enabled=False)
+    one = figures(run(cfg, autocross.records, motion="truth", tracks=tracks)[1], autocross, cfg)
+    assert one["colour_accuracy_by_range"]["10-15"] < 0.6 and one["colour_accuracy_by_range"]["15-20"] < 0.4
 
 
 def test_estimator_state_corrects_like_truth_and_none_does_not(cfg, autocross):
