@@ -143,16 +143,16 @@ def make_drive(spec: DriveSpec) -> Drive:
 
 def filter_config(spec: DriveSpec, gyro_bias: bool = False, **kw: object) -> FusionConfig:
     """Filter tuned consistently with the generator's noise."""
-    noise = ProcessNoise(
-        accel_density=spec.accel_sigma * math.sqrt(1 / 800), q_v=1e-6, q_r=0.1, q_bg=1e-8
-    )
+    noise = ProcessNoise(accel_density=spec.accel_sigma * math.sqrt(1 / 800), q_v=1e-6, q_r=0.1, q_bg=1e-8,
+                         gnss_bias_sigma=0.015, gnss_bias_tau_s=60.0)
+    values: dict = {"gnss_bias": False, "gyro_scale_var": 0.0, "window_s": 0.5, "max_future_s": 1.0, **kw}
     return FusionConfig(
         noise=noise,
         gating=GatingConfig(probability=0.9999, readmit_after=10),
         initial=InitialSigmas(p=0.1, theta=0.02, v=12.0, r=0.05, bg=0.03),
         gyro_bias=gyro_bias,
         gyro_sigma=spec.gyro_sigma,
-        **kw,  # type: ignore[arg-type]
+        **values,
     )
 
 

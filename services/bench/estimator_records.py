@@ -34,8 +34,8 @@ from services.bench.estimator_drive import (
 )
 from services.common.geodesy import EnuFrame
 from services.common.record import Record
-from services.estimator.core import EstimatorSettings, Geometry
 from services.estimator.ekf_model import InitialSigmas
+from services.estimator.settings import EstimatorSettings, Geometry
 
 ORIGIN = (math.radians(48.137), math.radians(11.575), 520.0)  # p_ref = the simulator's origin here
 TRUTH_EVERY = 16  # truth at 500 Hz

@@ -19,8 +19,8 @@ import numpy as np
 
 from schemas.messages import GnssFix, Heading, InsSolution
 from services.common.angles import wrap
-from services.estimator.core import Geometry
 from services.estimator.fusion import FusionConfig
+from services.estimator.settings import Geometry
 from services.estimator.smoother import rts_smooth
 
 

@@ -1,17 +1,12 @@
 """The estimator service's pure core: schema messages in, FusionCore events in measurement-time order,
 VehicleState out at a fixed rate on the measurement-time line.
 
-Ordering: arriving messages wait in a small reorder buffer and are released, sorted by (stamp, kind, sensor),
-once the newest stamp seen is more than `output_delay_s` past them (strictly, so that every message sharing
-a stamp is released together, whatever order they came in). Output tick T (a multiple of the output period
-on the GPS time line) is published when the release horizon passes T, as state_at(T): it holds every
-released measurement with stamp <= T. With output_delay_s = 0 (live default) this costs no waiting beyond
-the next later message; offline (`harness.drive`, inputs sorted by stamp) the outputs do not depend on the
-file order. A message later than the horizon is still applied at its true time (FusionCore rewinds) and
-changes the states published after it.
-
-Wheel speeds are fused with the steering angle (front wheels) and only when they agree with the newest
-Correvit velocity (carried to the wheel with the gyro yaw rate) within the slip threshold.
+Three layers: reorder.py admits and releases the inputs in measurement-time order (the one place that checks
+future, late and duplicate stamps), measurements.py maps each released input to filter measurements (kind, z,
+R, mounting), FusionCore (fusion.py) runs them through the EKF with a rewindable history. Output tick T (a
+multiple of the output period on the GPS time line) is published when the release horizon passes T, as
+state_at(T): it holds every released measurement with stamp <= T. Offline (`harness.drive`, inputs sorted by
+stamp) the outputs do not depend on the file order.
 
 Restart: STATE is latched (services/runtime/latch.py), so a restarted estimator receives the last state it
 published before any measurement. It starts from that (FusionCore.seed) instead of re-initialising from the next
@@ -30,17 +25,14 @@ is ignored.
 
 from __future__ import annotations
 
-import heapq
 import math
-from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from schemas import Message, keys
 from schemas.codec import Header
-from schemas.enums import GnssFixType, StateFlags
+from schemas.enums import StateFlags
 from schemas.messages import (
     EnuReference,
     FilterSnapshot,
@@ -52,20 +44,19 @@ from schemas.messages import (
     VehicleState,
     WheelSpeeds,
 )
-from services.estimator.ekf import GatingConfig
-from services.estimator.ekf_model import InitialSigmas, ProcessNoise, SensorMount
-from services.estimator.fusion import Estimate, FusionConfig, FusionCore
+from services.estimator.ekf_model import SensorMount
+from services.estimator.fusion import Estimate, FusionCore
+from services.estimator.measurements import INPUTS as MEASURED
+from services.estimator.measurements import Measurements, valid_r
+from services.estimator.reorder import Reorder
+from services.estimator.settings import EstimatorSettings, Geometry
 from services.runtime.core import Output, ServiceCore
 
 NS = 1_000_000_000
 WARM_MAX_GAP_S = 2.0  # a restart's last state older than this at the first measurement: re-initialise instead
 WARM_ACCEL_STD = 5.0  # m/s^2: how much the car's acceleration may have changed while the estimator was down
 WARM_YAW_ACCEL_STD = 0.5  # rad/s^2, likewise its yaw acceleration
-IMU_RATE_HZ = 800.0  # the VN-300's IMU output (thesis table 3.2)
-WHEEL_NAMES = ("wheel_fl", "wheel_fr", "wheel_rl", "wheel_rr")
-# release order of inputs sharing a stamp: the process input first, steering and Correvit before the wheels
-RANK = {"imu": 0, "enu_ref": 1, "heading": 2, "gnss1": 3, "gnss2": 4, "correvit": 5, "steering": 6, "wheels": 7}
-INPUTS = tuple(RANK)
+INPUTS = ("imu", "enu_ref", *MEASURED[1:])  # the inputs counted `in.NAME` (eval's rows)
 IN_KEYS = {name: f"in.{name}" for name in INPUTS}
 TIMEOUT_FLAGS = {
     "imu": StateFlags.IMU_TIMEOUT,
@@ -84,116 +75,6 @@ DEAD_RECKONING, GNSS_OUTLIER, WHEEL_SLIP, NOT_INITIALISED = (
                      StateFlags.NOT_INITIALISED))
 
 
-@dataclass(frozen=True)
-class Geometry:
-    """Sensor positions in body (m) and angles (rad), from the car config (see service.geometry_from_config)."""
-
-    gnss: tuple[tuple[float, float], tuple[float, float]] = ((-0.6, 0.0), (0.4, 0.0))
-    heading_angle: float = 0.0  # theta_s: direction of the antenna baseline gnss2 - gnss1 in body
-    correvit: tuple[float, float] = (0.8, 0.0)
-    correvit_angle: float = 0.0
-    wheels: tuple[tuple[float, float], ...] = ((1.0, 0.6), (1.0, -0.6), (-0.53, 0.59), (-0.53, -0.59))
-    wheel_radius: float = 0.2
-
-
-@dataclass(frozen=True)
-class EstimatorSettings:
-    """Everything tunable ([services.estimator], noise from [services.estimator.noise.*]); SI, angles rad."""
-
-    output_rate_hz: float = 200.0
-    history_s: float = 0.5
-    output_delay_s: float = 0.0
-    max_future_s: float = 1.0
-    reset_after_rejections: int = 400  # consecutive late/future messages that mean the time line jumped
-    gyro_bias: bool = True
-    # the GNSS error both antennas share: a 2-state first-order Gauss-Markov bias (.noise.gnss of the config)
-    gnss_bias: bool = True
-    gnss_bias_std_m: float = 0.015
-    gnss_bias_tau_s: float = 60.0
-    # process
-    accel_density: float = 0.14e-3 * 9.80665  # m/s^2/sqrt(Hz)
-    gyro_sigma: float = math.radians(0.0035) * math.sqrt(800.0)  # rad/s per sample
-    # Systematic errors no state models (a scale factor, a mounting angle: constant per unit or per power-on).
-    # White at 800 Hz (gyro) or 250 Hz (Correvit) they would average away to nothing and the filter would trust
-    # the integrated rate or speed far beyond the sensor; each sample counts as 1 / (1 + 2 tau / dt) of an
-    # independent one instead (as the wheels' slip below): over a window of tau the error is one error.
-    gyro_scale_std: float = 0.001  # of the rate (VN-300 class MEMS gyro, factory calibrated: assumption)
-    correvit_scale_std: float = 0.002  # of the speed (Correvit SF-II data sheet: < +-0.2 %)
-    correvit_mount_std_rad: float = math.radians(0.2)  # mounting-angle tolerance about z
-    systematic_tau_s: float = 1.0
-    q_v: float = 1e-4
-    q_r: float = 0.5
-    q_bg: float = 1e-10
-    initial: InitialSigmas = field(default_factory=InitialSigmas)
-    gate_probability: float = 0.9999
-    readmit_after: int = 10
-    # measurements
-    gnss_std_floor_m: float = 0.01
-    gnss_std_inflation: float = 1.0
-    # the receiver's pos_std covers its whole error: with the bias state, R is what the bias leaves of it
-    gnss_std_includes_bias: bool = True
-    gnss_min_fix: int = int(GnssFixType.FIX_3D)
-    heading_std_floor_rad: float = math.radians(0.05)
-    correvit_speed_rel: float = 0.002
-    correvit_angle_std_rad: float = math.radians(0.2)
-    correvit_std_floor_mps: float = 0.01
-    wheel_std_radps: float = 0.05
-    wheel_model_std_mps: float = 0.3  # longitudinal tyre slip of driven / braked / free-rolling wheels
-    # the slip's correlation time: white, 4 wheels at 100 Hz would average it away (an overconfident velocity
-    # and position); each sample counts as 1 / (1 + 2 tau / dt) of an independent one (R scaled up by that)
-    wheel_slip_tau_s: float = 0.25
-    wheel_slip_abs_mps: float = 0.3  # a wheel off the Correvit by more than abs + rel * speed is slipping
-    wheel_slip_rel: float = 0.03
-    # health
-    timeouts_s: dict[str, float] = field(default_factory=lambda: {
-        "imu": 0.02, "gnss1": 0.5, "gnss2": 0.5, "heading": 0.5, "correvit": 0.05, "wheels": 0.05})
-    dead_reckoning_s: float = 0.5
-    # the whole filter (FilterSnapshot) every this many seconds of output ticks, for a warm restart; 0: never
-    snapshot_period_s: float = 0.5
-
-    def fusion_config(self) -> FusionConfig:
-        return FusionConfig(
-            noise=ProcessNoise(self.accel_density, self.q_v, self.q_r, self.q_bg, self.gnss_bias_std_m,
-                               self.gnss_bias_tau_s),
-            gating=GatingConfig(probability=self.gate_probability, readmit_after=self.readmit_after),
-            initial=self.initial,
-            gyro_bias=self.gyro_bias,
-            gnss_bias=self.gnss_bias,
-            gyro_sigma=self.gyro_sigma,
-            gyro_scale_var=self.gyro_scale_std**2 * (1.0 + 2.0 * self.systematic_tau_s * IMU_RATE_HZ),
-            window_s=self.history_s,
-            max_future_s=self.max_future_s,
-        )
-
-
-class _Interval:
-    """A running mean of one input's message interval [s] (what one sample's share of a correlated error
-    is measured in)."""
-
-    __slots__ = ("_last", "mean_s")
-
-    def __init__(self, nominal_s: float) -> None:
-        self.mean_s = nominal_s
-        self._last: int | None = None
-
-    def see(self, stamp: int) -> float:
-        last, self._last = self._last, stamp
-        if last is not None and 0 < stamp - last < NS:
-            self.mean_s += 0.05 * ((stamp - last) / NS - self.mean_s)
-        return self.mean_s
-
-
-class _RecentStamps:
-    """Stamps seen per input within the history window: duplicate detection in any arrival order.
-    EstimatorCore._arrive keeps both (inline, per message): add to both, forget from the left of `order`."""
-
-    __slots__ = ("order", "stamps")
-
-    def __init__(self) -> None:
-        self.stamps: set[int] = set()
-        self.order: deque[int] = deque()
-
-
 class EstimatorCore(ServiceCore):
     """IMU, GNSS 1/2, heading, Correvit, wheels + steering -> fsd/state (VehicleState)."""
 
@@ -203,7 +84,7 @@ class EstimatorCore(ServiceCore):
                  event_log: list | None = None) -> None:
         super().__init__()
         self.settings = st = settings or EstimatorSettings()
-        self.geometry = g = geometry or Geometry()
+        self.geometry = geometry or Geometry()
         if st.output_rate_hz <= 0 or st.history_s <= 0 or st.output_delay_s < 0 or st.snapshot_period_s < 0:
             raise ValueError("estimator: output_rate_hz and history_s must be positive, output_delay_s and "
                              "snapshot_period_s >= 0")
@@ -217,16 +98,6 @@ class EstimatorCore(ServiceCore):
                                    for name, flag in TIMEOUT_FLAGS.items())
         self._dr_ns = round(st.dead_reckoning_s * NS)
         self._snap_period = round(st.snapshot_period_s * NS)
-        self._gnss_floor2 = st.gnss_std_floor_m**2
-        self._gnss_bias_var = st.gnss_bias_std_m**2 if st.gnss_bias and st.gnss_std_includes_bias else 0.0
-        self._gnss_mounts = tuple(SensorMount(f"gnss{i + 1}", p) for i, p in enumerate(g.gnss))
-        self._heading_mount = SensorMount("heading", angle=g.heading_angle)
-        self._correvit_mount = SensorMount("correvit", g.correvit, g.correvit_angle)
-        self._imu_mount = SensorMount(self.settings.fusion_config().imu_name)
-        self._cv_c, self._cv_s = math.cos(g.correvit_angle), math.sin(g.correvit_angle)
-        self._wheel_slip2 = (st.wheel_model_std_mps / g.wheel_radius) ** 2
-        self._rear_mounts = {i: SensorMount(WHEEL_NAMES[i], g.wheels[i], 0.0, g.wheel_radius) for i in (2, 3)}
-        self._front_mounts: dict[tuple[int, float], SensorMount] = {}
         self._dispatch: dict[str, object] = {}
         self._reset()
         self.on(keys.IMU, self._on_imu)
@@ -242,19 +113,10 @@ class EstimatorCore(ServiceCore):
 
     def _reset(self) -> None:
         self.fusion = FusionCore(self.settings.fusion_config())
-        self._heap: list[tuple] = []
-        self._n_pushed = 0
-        self._newest: int | None = None
-        self._horizon: int | None = None  # every message with stamp < horizon is released
+        self._order = Reorder(self._delay, self._history, self._future, self.counts)
+        self._measure = Measurements(self.settings, self.geometry, self.fusion.config.imu_name, self.counts)
         self._next_tick: int | None = None
-        self._seen = {k: _RecentStamps() for k in INPUTS}
         self._last_in: dict[str, int] = {}
-        self._steer = 0.0
-        self._gyro_z = 0.0
-        self._correvit: tuple[int, float, float] | None = None  # stamp, body v at the IMU
-        self._wheel_slip = False
-        self._wheel_interval = _Interval(0.01)  # the wheel message interval (for the slip's R)
-        self._correvit_interval = _Interval(1.0 / 250.0)
         self._reject_run = 0
         self.enu_ref: EnuReference | None = None
         self._warm: VehicleState | None = None  # a restart's last published state, until the first release
@@ -318,7 +180,7 @@ class EstimatorCore(ServiceCore):
     def _on_own_state(self, key: str, m: Message) -> Sequence[Output]:
         """The latched last state of this estimator's previous process: kept for a warm restart (module doc)."""
         assert isinstance(m, VehicleState)
-        if self._newest is None and not m.flags & NOT_INITIALISED and not self.fusion.initialised:
+        if self._order.newest is None and not m.flags & NOT_INITIALISED and not self.fusion.initialised:
             self._warm = m
         return ()
 
@@ -326,7 +188,7 @@ class EstimatorCore(ServiceCore):
         """The latched last filter snapshot of this estimator's previous process: kept for a warm restart when it
         is of this filter's state layout and well formed (module doc)."""
         assert isinstance(m, FilterSnapshot)
-        if self._newest is not None or self.fusion.initialised:
+        if self._order.newest is not None or self.fusion.initialised:
             return ()
         problem = self._snapshot_problem(m)
         if problem is not None:
@@ -393,53 +255,18 @@ class EstimatorCore(ServiceCore):
         if not all(map(math.isfinite, check)):
             self.reject(f"{name}.nan", "non-finite value")
             return ()
-        newest = self._newest
-        if newest is not None:
-            if stamp > newest + self._future:
-                return self._time_reject(name, "future", stamp)
-            if stamp < newest - self._history:
-                return self._time_reject(name, "late", stamp)
-        seen = self._seen[name]
-        stamps = seen.stamps
-        if stamp in stamps:
-            self.reject(f"{name}.duplicate", f"stamp {stamp}")
-            return ()
-        order, oldest = seen.order, (newest or stamp) - self._history
-        while order and order[0] < oldest:
-            stamps.discard(order.popleft())
-        order.append(stamp)
-        stamps.add(stamp)
+        order = self._order
+        why = order.check(name, stamp)
+        if why is not None:
+            if why == "duplicate":
+                self.reject(f"{name}.duplicate", f"stamp {stamp}")
+                return ()
+            return self._time_reject(name, why, stamp)
         self._reject_run = 0
-        heap = self._heap
-        self._n_pushed += 1
-        item = (stamp, RANK[name], self._n_pushed, name, values)
-        if newest is None or stamp > newest:
-            self._newest = newest = stamp
-        horizon = self._horizon
-        if horizon is not None and stamp < horizon:
-            self.counts["late_applied"] += 1
-            self._release(item)  # late: straight in, applied at its true time
-            return ()
-        heapq.heappush(heap, item)
-        limit = newest - self._delay  # release everything strictly older
-        if horizon is not None and limit <= horizon:
-            return ()
-        out: list[Output] = []
-        release, publish = self._release, self._publish_until
-        while heap and heap[0][0] < limit:
-            it = heapq.heappop(heap)
-            nt = self._next_tick  # publish() is called only when a tick is due (most messages publish none)
-            if nt is not None and nt < it[0]:
-                publish(it[0], out)
-            release(it)
-        self._horizon = limit
-        nt = self._next_tick
-        if nt is not None and nt < limit:
-            publish(limit, out)
-        return out
+        return order.offer(name, stamp, values, self._release, self._publish_until)
 
     def _time_reject(self, name: str, reason: str, stamp: int) -> Sequence[Output]:
-        self.reject(f"{name}.{reason}", f"stamp {stamp} vs newest {self._newest}")
+        self.reject(f"{name}.{reason}", f"stamp {stamp} vs newest {self._order.newest}")
         self._reject_run += 1
         if self._reject_run >= self.settings.reset_after_rejections:
             self.counts["time_jump_resets"] += 1
@@ -451,7 +278,7 @@ class EstimatorCore(ServiceCore):
     # ------------------------------------------------------------ release (measurement-time order)
 
     def _release(self, item: tuple) -> None:
-        stamp, _, _, name, v = item
+        stamp, _, name, _, v = item
         last_in = self._last_in
         if stamp > last_in.get(name, stamp - 1):
             last_in[name] = stamp
@@ -459,111 +286,21 @@ class EstimatorCore(ServiceCore):
             self._warm_start(stamp)
         if self._next_tick is None:  # the first tick: the first multiple of the period at or after this
             self._next_tick = -(-stamp // self._period) * self._period
-        if name == "imu":  # validated by _arrive: straight into the history
-            self._gyro_z = v[2]
-            if not self.fusion.add_validated("imu", stamp, v, None, self._imu_mount):
-                self.reject(f"imu.{self.fusion.last_rejection}")
-            elif self.event_log is not None:
-                self.event_log.append(("imu", stamp, v[:2], v[2]))
+        self._measure.map(name, stamp, v, self._add)
+
+    def _add(self, name: str, kind: str, stamp: int, z: tuple, r: np.ndarray | None, mount: SensorMount,
+             logged: object) -> None:
+        """One measurement into the filter (z finite: _arrive; R checked here: a config floor of 0 or an
+        infinite receiver std is rejected, `NAME.invalid`). `logged`: R as the event log gives it."""
+        if r is not None and not valid_r(r):
+            self.reject(f"{name}.invalid")
             return
-        if name == "gnss1" or name == "gnss2":
-            mount = self._gnss_mounts[0 if name == "gnss1" else 1]
-            floor2, k, b2 = self._gnss_floor2, self.settings.gnss_std_inflation, self._gnss_bias_var
-            sn, se = k * v[2], k * v[3]
-            rd = (max(floor2, se * se - b2), max(floor2, sn * sn - b2))
-            self._add(name, "gnss", stamp, v[:2], np.array([[rd[0], 0.0], [0.0, rd[1]]]), mount, rd)
-        elif name == "heading":
-            s = max(self.settings.heading_std_floor_rad, v[1])
-            self._add(name, "heading", stamp, v[:1], np.array([[s * s]]), self._heading_mount, s * s)
-        elif name == "correvit":
-            self._add(name, "correvit", stamp, v, self._correvit_r(stamp, v), self._correvit_mount)
-            self._remember_correvit(stamp, v)
-        elif name == "steering":
-            self._steer = v[0]
-        elif name == "wheels":
-            self._wheels(stamp, v)
-
-    def _add(self, name: str, kind: str, stamp: int, z: tuple, r: np.ndarray, mount: SensorMount,
-             logged: object = None) -> None:
-        """z is finite (_arrive); an R without a finite, positive diagonal (a config floor of 0, an infinite
-        receiver std) takes FusionCore's validating path, which rejects it as before. `logged`: R as the
-        event log gives it (variances, a variance) when not r itself."""
         f = self.fusion
-        if r.shape[0] == 1:
-            good = 0.0 < r[0, 0] < math.inf
-        else:
-            r00, r11 = r[0, 0], r[1, 1]
-            good = 0.0 < r00 < math.inf and 0.0 < r11 < math.inf and math.isfinite(r[0, 1])
-        ok = f.add_validated(kind, stamp, z, r, mount) if good else f.add_measurement(kind, stamp, z, r, mount)
-        if not ok:
-            self.reject(f"{name}.{f.last_rejection or 'rejected'}")
+        if not f.add_validated(kind, stamp, z, r, mount):
+            self.reject(f"{name}.{f.last_rejection}")
         elif self.event_log is not None:
-            self.event_log.append((kind, stamp, z, r if logged is None else logged, mount))
-
-    def _correvit_r(self, stamp: int, v: tuple) -> np.ndarray:
-        """Speed error along the velocity, angle error across it (white plus the systematic scale and mounting
-        errors, correlated over systematic_tau_s), plus an isotropic floor (sensor frame)."""
-        st = self.settings
-        speed2 = v[0] * v[0] + v[1] * v[1]
-        k = 1.0 + 2.0 * st.systematic_tau_s / self._correvit_interval.see(stamp)
-        a2 = (st.correvit_speed_rel**2 + k * st.correvit_scale_std**2) * speed2
-        b2 = (st.correvit_angle_std_rad**2 + k * st.correvit_mount_std_rad**2) * speed2
-        floor2 = st.correvit_std_floor_mps**2
-        speed = math.sqrt(speed2)
-        if speed < 1e-6:
-            return np.diag([floor2 + a2, floor2 + b2])
-        c, s = v[0] / speed, v[1] / speed
-        return np.array([[c * c * a2 + s * s * b2 + floor2, c * s * (a2 - b2)],
-                         [c * s * (a2 - b2), s * s * a2 + c * c * b2 + floor2]])
-
-    def _remember_correvit(self, stamp: int, v: tuple) -> None:
-        """Body velocity at the IMU from the Correvit and the gyro: v = R(theta_s)^T z - r x p_s."""
-        c, s = self._cv_c, self._cv_s
-        ux, uy = c * v[0] - s * v[1], s * v[0] + c * v[1]
-        r = self._gyro_z
-        px, py = self.geometry.correvit
-        self._correvit = (stamp, ux + r * py, uy - r * px)
-
-    def _wheel_variance(self, stamp: int) -> np.ndarray:
-        """R of one wheel sample: sensor noise + the tyre slip, inflated for its correlation over the
-        message interval (EstimatorSettings.wheel_slip_tau_s)."""
-        st = self.settings
-        inflation = 1.0 + 2.0 * st.wheel_slip_tau_s / self._wheel_interval.see(stamp)
-        return np.array([[st.wheel_std_radps**2 + self._wheel_slip2 * inflation]])
-
-    def _wheels(self, stamp: int, omega: tuple) -> None:
-        st, g = self.settings, self.geometry
-        wheel_r = self._wheel_variance(stamp)
-        ref = self._correvit
-        fresh = ref is not None and stamp - ref[0] <= self._timeouts.get("correvit", NS)
-        r = self._gyro_z
-        slip = False
-        steer = self._steer
-        for i, om in enumerate(omega):
-            wx, wy = g.wheels[i]
-            ang = steer if i < 2 else 0.0
-            if fresh:
-                assert ref is not None
-                c, s = math.cos(ang), math.sin(ang)
-                expected = c * (ref[1] - r * wy) + s * (ref[2] + r * wx)
-                if abs(om * g.wheel_radius - expected) > st.wheel_slip_abs_mps + st.wheel_slip_rel * abs(expected):
-                    slip = True
-                    self.counts[f"wheel_slip.{WHEEL_NAMES[i]}"] += 1
-                    continue
-            self._add("wheels", "wheel", stamp, (om,), wheel_r, self._wheel_mount(i, ang))
-        self._wheel_slip = slip
-
-    def _wheel_mount(self, i: int, angle: float) -> SensorMount:
-        if i >= 2:
-            return self._rear_mounts[i]
-        key = (i, angle)
-        m = self._front_mounts.get(key)
-        if m is None:
-            if len(self._front_mounts) > 4096:
-                self._front_mounts.clear()
-            m = self._front_mounts[key] = SensorMount(WHEEL_NAMES[i], self.geometry.wheels[i], angle,
-                                                      self.geometry.wheel_radius)
-        return m
+            self.event_log.append(("imu", stamp, z[:2], z[2]) if r is None else
+                                  (kind, stamp, z, r if logged is None else logged, mount))
 
     # ------------------------------------------------------------ output
 
@@ -603,7 +340,7 @@ class EstimatorCore(ServiceCore):
             o1, o2 = o2, o1  # o1: the antenna with the newest outcome
         if o1 is not None and (o1[1] == "gated" or (o2 is not None and o2[0] == o1[0] and o2[1] == "gated")):
             flags |= GNSS_OUTLIER
-        if self._wheel_slip:
+        if self._measure.wheel_slip:
             flags |= WHEEL_SLIP
         return flags
 
@@ -631,16 +368,7 @@ class EstimatorCore(ServiceCore):
 
     def close(self) -> Sequence[Output]:
         """End of input: release what waits in the reorder buffer and publish the ticks it covers."""
-        out: list[Output] = []
-        heap = self._heap
-        while heap:
-            it = heapq.heappop(heap)
-            self._publish_until(it[0], out)
-            self._release(it)
-        if self._newest is not None:
-            self._horizon = self._newest + 1
-            self._publish_until(self._newest + 1, out)
-        return out
+        return self._order.close(self._release, self._publish_until)
 
     def details(self) -> dict[str, float]:
         d: dict[str, float] = {}

@@ -42,11 +42,12 @@ class EkfError(ValueError):
 
 @dataclass(frozen=True)
 class GatingConfig:
-    """Chi-square gate probability and re-admission count, per measurement kind (with defaults)."""
+    """Chi-square gate probability and re-admission count (EstimatorSettings' gate_probability, readmit_after),
+    optionally per measurement kind."""
 
-    probability: float = 0.9999
+    probability: float
+    readmit_after: int
     per_kind_probability: Mapping[str, float] = field(default_factory=dict)
-    readmit_after: int = 10
     per_kind_readmit: Mapping[str, int] = field(default_factory=dict)
 
     def gate(self, kind: str, dim: int) -> float:
@@ -73,14 +74,14 @@ class Ekf:
 
     def __init__(
         self,
-        noise: ProcessNoise | None = None,
-        gating: GatingConfig | None = None,
-        gyro_bias: bool = False,
-        max_dt_s: float = 0.01,
-        gnss_bias: bool = False,
+        noise: ProcessNoise,
+        gating: GatingConfig,
+        gyro_bias: bool,
+        max_dt_s: float,
+        gnss_bias: bool,
     ) -> None:
-        self.noise = noise or ProcessNoise()
-        self.gating = gating or GatingConfig()
+        self.noise = noise
+        self.gating = gating
         self.layout = StateLayout(gyro_bias, gnss_bias)
         self.dim = self.layout.dim
         self._bg = self.layout.bg

@@ -115,14 +115,15 @@ class ProcessNoise:
     q_v: extra velocity random walk for model error, n_v (m^2/s^3). q_r: yaw-rate random walk, n_r (rad^2/s^3).
     q_bg: gyro bias random walk (rad^2/s^3), used with the bias state only.
     gnss_bias_sigma (m), gnss_bias_tau_s (s): stationary sigma and time constant of the GNSS bias.
+    No defaults: the estimator's are EstimatorSettings' (settings.py), the one place of them.
     """
 
-    accel_density: float = 0.002
-    q_v: float = 1e-3
-    q_r: float = 0.5
-    q_bg: float = 1e-8
-    gnss_bias_sigma: float = 0.015
-    gnss_bias_tau_s: float = 60.0
+    accel_density: float
+    q_v: float
+    q_r: float
+    q_bg: float
+    gnss_bias_sigma: float
+    gnss_bias_tau_s: float
 
     def diagonal(self, dim: int) -> np.ndarray:
         """Noise PSD per state (zero on p and theta); 2 sigma^2 / tau on the GNSS bias; q_r on r, which enters
@@ -336,6 +337,9 @@ MEASUREMENTS: dict[str, MeasFn] = {
     "wheel": h_wheel,
     "yaw_rate": h_yaw_rate,
 }
+# The one tie-break table of events and inputs sharing a stamp: the process input first, heading before GNSS
+# (initialisation), Correvit and steering (an input, not a measurement) before the wheels.
+RANK: dict[str, int] = {"imu": 0, "heading": 1, "gnss": 2, "correvit": 3, "steering": 4, "wheel": 5, "yaw_rate": 6}
 MEAS_DIM: dict[str, int] = {"gnss": 2, "heading": 1, "correvit": 2, "wheel": 1, "yaw_rate": 1}
 ANGULAR: frozenset[str] = frozenset({"heading"})
 

@@ -15,79 +15,42 @@ from __future__ import annotations
 
 import math
 from bisect import bisect_left, bisect_right
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
 from services.common.angles import wrap
-from services.estimator.ekf import Ekf, GatingConfig
+from services.estimator.ekf import Ekf
 from services.estimator.ekf_model import (
     MEAS_DIM,
     PX,
     PY,
+    RANK,
     TH,
     YR,
-    InitialSigmas,
-    ProcessNoise,
     SensorMount,
 )
+from services.estimator.fusion_types import (
+    IMU,
+    Estimate,
+    Event,
+    FinalHook,
+    FusionConfig,
+    FusionError,
+    Recorder,
+    Snapshot,
+    covariance,
+    new_snapshot,
+    stamp_of,
+    vector,
+)
+
+__all__ = ["Estimate", "FusionConfig", "FusionCore", "FusionError", "Snapshot"]
 
 NS = 1_000_000_000
-IMU = "imu"
-# processing order of events that share a stamp: the input first, heading before GNSS (initialisation)
-KIND_RANK = {IMU: 0, "heading": 1, "gnss": 2, "correvit": 3, "wheel": 4, "yaw_rate": 5}
 OUTCOMES = ("accepted", "readmitted", "gated", "pre_init")
 REJECTIONS = ("late_rejected", "duplicates", "invalid", "future_rejected")
-
-
-class FusionError(ValueError):
-    """Malformed input (unknown kind, wrong shape, non-integer stamp) or a query the core cannot answer."""
-
-
-@dataclass(frozen=True)
-class FusionConfig:
-    noise: ProcessNoise = field(default_factory=ProcessNoise)
-    gating: GatingConfig = field(default_factory=GatingConfig)
-    initial: InitialSigmas = field(default_factory=InitialSigmas)
-    gyro_bias: bool = False
-    gnss_bias: bool = False  # the GNSS position bias common to both antennas (sigma, tau in noise)
-    gyro_sigma: float = 0.005  # rad/s, per IMU sample: R of the yaw-rate measurement
-    # the gyro's scale-factor error: R grows by gyro_scale_var * r^2 (EstimatorSettings.gyro_scale_std)
-    gyro_scale_var: float = 0.0
-    imu_name: str = IMU
-    window_s: float = 0.5
-    max_future_s: float = 1.0
-    init_heading_max_age_s: float = 0.2
-    max_predict_dt_s: float = 0.01
-    # the yaw-rate noise is added per gyro interval; with no gyro sample for this long, at other events too
-    yaw_noise_max_s: float = 0.01
-
-
-class Estimate(NamedTuple):  # a NamedTuple: built at every output tick, several times cheaper than a dataclass
-    """x, P at stamp_ns; newest_ns: stamp of the newest event it includes; accel: the held IMU input."""
-
-    stamp_ns: int
-    x: np.ndarray
-    P: np.ndarray
-    newest_ns: int = -1
-    accel: tuple[float, float] = (0.0, 0.0)
-
-
-# recorder(order_key, stamp_ns, kind, x_pred, P_pred, F, x_filt, P_filt), per processed event after
-# initialisation; a replay after a late event calls it again for the same keys (the last call counts)
-Recorder = Callable[[tuple, int, str, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray], None]
-# on_final(stamp_ns, kind, x, P): an event left the history window, its posterior is final
-FinalHook = Callable[[int, str, np.ndarray, np.ndarray], None]
-
-
-class _Event:
-    __slots__ = ("key", "kind", "mount", "outcome", "r", "stamp", "z")
-
-    def __init__(self, key: tuple, kind: str, stamp: int, z: np.ndarray, r: Any, mount: SensorMount) -> None:
-        self.key, self.kind, self.stamp, self.z, self.r, self.mount = key, kind, stamp, z, r, mount
-        self.outcome: str | None = None
 
 
 class FusionCore:
@@ -95,11 +58,11 @@ class FusionCore:
 
     def __init__(
         self,
-        config: FusionConfig | None = None,
+        config: FusionConfig,
         on_final: FinalHook | None = None,
         recorder: Recorder | None = None,
     ) -> None:
-        self.config = cfg = config or FusionConfig()
+        self.config = cfg = config
         if cfg.window_s <= 0 or cfg.max_future_s <= 0:
             raise FusionError("window_s and max_future_s must be positive")
         self._ekf = Ekf(cfg.noise, cfg.gating, cfg.gyro_bias, cfg.max_predict_dt_s, cfg.gnss_bias)
@@ -122,12 +85,12 @@ class FusionCore:
         self._yaw_t = 0  # stamp up to which the yaw-rate noise is in P
         # history
         self._keys: list[tuple] = []
-        self._events: list[_Event] = []
-        self._snaps: list[tuple] = []
+        self._events: list[Event] = []
+        self._snaps: list[Snapshot] = []
         self._keyset: set[tuple] = set()
         self._base = self._snapshot()
         self._newest: int | None = None
-        self._floor = -1  # events at or before this stamp are late (seed(): the estimate starts after them)
+        self._floor = -1  # events at or before this stamp are late: the history starts after it (seed, _set_base)
         self._counts: dict[str, dict[str, int]] = {}
         self._last_stamp: dict[str, int] = {}
         self._last_outcome: dict[str, tuple[int, str]] = {}
@@ -143,7 +106,7 @@ class FusionCore:
             z = (float(ax), float(ay), float(gyro_z))
         except (TypeError, ValueError) as e:
             raise FusionError(f"IMU sample needs 2 accel values and a gyro value: {accel_xy!r}, {gyro_z!r}") from e
-        return self._admit(IMU, _stamp(stamp_ns), z, z, None, self._imu_mount)
+        return self._admit(IMU, stamp_of(stamp_ns), z, z, None, self._imu_mount)
 
     def add_measurement(
         self,
@@ -158,12 +121,12 @@ class FusionCore:
         dim = MEAS_DIM.get(kind)
         if dim is None:
             raise FusionError(f"unknown measurement kind {kind!r}; known: {sorted(MEAS_DIM)}")
-        zv = _vector(z, dim, "z")
-        r = _covariance(R, dim)
+        zv = vector(z, dim, "z")
+        r = covariance(R, dim)
         mount = SensorMount.coerce(sensor_params, kind)
         if kind == "wheel" and mount.radius <= 0.0:
             raise FusionError(f"wheel {mount.name!r} needs a positive radius")
-        stamp = _stamp(stamp_ns)
+        stamp = stamp_of(stamp_ns)
         rl = r.ravel().tolist()
         if not (all(map(math.isfinite, rl)) and all(v > 0.0 for v in rl[:: dim + 1])):
             self._reject(kind, "invalid")
@@ -173,18 +136,22 @@ class FusionCore:
     def add_validated(self, kind: str, stamp: int, z: tuple, r: np.ndarray | None, mount: SensorMount) -> bool:
         """The admission path of a caller that has validated already (EstimatorCore): stamp an int, z a tuple
         of finite floats of the kind's size ((ax, ay, gyro_z) for IMU), r a finite m x m covariance with a
-        positive diagonal (None for IMU), and no event given twice (it is not looked for here, so do not mix
-        with add_imu / add_measurement on one core). Only the window checks remain. True when admitted."""
+        positive diagonal (None for IMU), no event given twice and none in the far future (EstimatorCore's
+        reorder.py checks both; they are not looked for here, so do not mix with add_imu / add_measurement on
+        one core). Only the history's own bound remains (_insert). True when admitted."""
         zv = z if kind == IMU else np.array(z)
-        return self._insert(kind, stamp, (stamp, KIND_RANK[kind], mount.name, *z, mount.angle), zv, r, mount)
+        return self._insert(kind, stamp, (stamp, RANK[kind], mount.name, *z, mount.angle), zv, r, mount)
 
     def _admit(self, kind: str, stamp: int, zl: tuple, z: Any, r: Any, mount: SensorMount) -> bool:
         if not all(map(math.isfinite, zl)):
             self._reject(kind, "invalid")
             return False
-        key = (stamp, KIND_RANK[kind], mount.name, *zl, mount.angle)
+        key = (stamp, RANK[kind], mount.name, *zl, mount.angle)
         if key in self._keyset:
             self._reject(kind, "duplicates")
+            return False
+        if self._newest is not None and stamp > self._newest + self._future_ns:
+            self._reject(kind, "future_rejected")
             return False
         if not self._insert(kind, stamp, key, z, r, mount):
             return False
@@ -192,20 +159,15 @@ class FusionCore:
         return True
 
     def _insert(self, kind: str, stamp: int, key: tuple, z: Any, r: Any, mount: SensorMount) -> bool:
-        """Window checks, then the event goes into the history at its place in the total order."""
+        """The event goes into the history at its place in the total order, unless it is older than what the
+        history can rewind to (before the window, or at or before a seed): such an event is counted
+        `late_rejected`, never predicted to (a negative dt)."""
         newest = self._newest
-        if stamp <= self._floor:
+        if stamp <= self._floor or (newest is not None and stamp < newest - self._window_ns):
             self._reject(kind, "late_rejected")
             return False
-        if newest is not None:
-            if stamp < newest - self._window_ns:
-                self._reject(kind, "late_rejected")
-                return False
-            if stamp > newest + self._future_ns:
-                self._reject(kind, "future_rejected")
-                return False
         self.last_rejection = None
-        ev = _Event(key, kind, stamp, z, r, mount)
+        ev = Event(key, kind, stamp, z, r, mount)
         keys = self._keys
         if not keys or key > keys[-1]:
             keys.append(key)
@@ -236,7 +198,7 @@ class FusionCore:
             return
         self._restore(snaps[i - 1] if i > 0 else self._base)
         last_outcome, last_fused = self._last_outcome, self._last_fused
-        process, ekf, counts = self._process, self._ekf, self._counts
+        process, snapshot, counts = self._process, self._snapshot, self._counts
         for ev in events[i:]:
             outcome = process(ev)
             if outcome != ev.outcome:
@@ -245,9 +207,7 @@ class FusionCore:
                     c[ev.outcome] -= 1
                 c[outcome] += 1
                 ev.outcome = outcome
-            # as _snapshot(), inline: one per event
-            snaps.append((self._t, ekf.x, ekf.P, ekf.rejections, self._accel, self._init, self._pre_heading,
-                          self._last_gyro, self._yaw_t))
+            snaps.append(snapshot())
             if ev.kind == IMU:
                 continue
             name = ev.mount.name
@@ -257,7 +217,7 @@ class FusionCore:
             if (outcome == "accepted" or outcome == "readmitted") and ev.stamp > last_fused.get(name, -1):
                 last_fused[name] = ev.stamp
 
-    def _process(self, ev: _Event) -> str:
+    def _process(self, ev: Event) -> str:
         kind = ev.kind
         if not self._init:
             return self._process_pre_init(ev)
@@ -286,7 +246,7 @@ class FusionCore:
             return "readmitted" if res.readmitted else "accepted"
         return "gated"
 
-    def _process_pre_init(self, ev: _Event) -> str:
+    def _process_pre_init(self, ev: Event) -> str:
         kind = ev.kind
         if kind == IMU:
             self._t = ev.stamp
@@ -299,7 +259,7 @@ class FusionCore:
             return "accepted"
         return "pre_init"
 
-    def _initialise(self, ev: _Event) -> None:
+    def _initialise(self, ev: Event) -> None:
         """Start at the first GNSS fix, with the latest heading when one is recent enough (eq. 4.19)."""
         sig = self.config.initial
         ph = self._pre_heading
@@ -348,22 +308,29 @@ class FusionCore:
         p0 = self.config.initial.covariance(dim, heading_known=True, gnss_bias=self.config.noise.gnss_bias_sigma)
         p0[:n, :n] = P
         self._ekf.reset(x0, p0)
-        stamp = _stamp(stamp_ns)
+        stamp = stamp_of(stamp_ns)
         self._t = self._yaw_t = self._floor = stamp
         self._accel = (float(accel[0]), float(accel[1]))
         self._last_gyro = float(x0[YR])
         self._init = True
         self._base = self._snapshot()
 
-    def _snapshot(self) -> tuple:
+    def _snapshot(self) -> Snapshot:
         e = self._ekf
-        return (self._t, e.x, e.P, e.rejections, self._accel, self._init, self._pre_heading, self._last_gyro,
-                self._yaw_t)
+        return new_snapshot(Snapshot, (self._t, e.x, e.P, e.rejections, self._accel, self._init,
+                                        self._pre_heading, self._last_gyro, self._yaw_t))
 
-    def _restore(self, snap: tuple) -> None:
+    def _restore(self, snap: Snapshot) -> None:
         e = self._ekf
         (self._t, e.x, e.P, e.rejections, self._accel, self._init, self._pre_heading, self._last_gyro,
          self._yaw_t) = snap
+
+    def _set_base(self, snap: Snapshot, stamp: int) -> None:
+        """The history now starts after the event at `stamp` (its posterior `snap`): nothing at or before it can
+        be applied any more (it would be predicted to backwards), so it is late (_insert). The window check
+        already refuses such events after a prune; after finalise() the floor is what refuses them."""
+        self._base = snap
+        self._floor = max(self._floor, stamp)
 
     def _prune(self) -> None:
         """Finalise and drop events older than the window (the last dropped one becomes the base)."""
@@ -374,9 +341,9 @@ class FusionCore:
             return
         if self._on_final is not None:
             for ev, snap in zip(self._events[:j], self._snaps[:j], strict=True):
-                if snap[5]:
-                    self._on_final(ev.stamp, ev.kind, snap[1], snap[2])
-        self._base = self._snaps[j - 1]
+                if snap.init:
+                    self._on_final(ev.stamp, ev.kind, snap.x, snap.P)
+        self._set_base(self._snaps[j - 1], self._events[j - 1].stamp)
         for k in self._keys[:j]:
             self._keyset.discard(k)
         del self._keys[:j], self._events[:j], self._snaps[:j]
@@ -386,10 +353,10 @@ class FusionCore:
         self.process_pending()
         if self._on_final is not None:
             for ev, snap in zip(self._events, self._snaps, strict=True):
-                if snap[5]:
-                    self._on_final(ev.stamp, ev.kind, snap[1], snap[2])
+                if snap.init:
+                    self._on_final(ev.stamp, ev.kind, snap.x, snap.P)
         if self._snaps:
-            self._base = self._snaps[-1]
+            self._set_base(self._snaps[-1], self._events[-1].stamp)
         self._keyset.clear()
         self._keys.clear()
         self._events.clear()
@@ -417,7 +384,7 @@ class FusionCore:
     def state_at(self, stamp_ns: int) -> Estimate:
         """The estimate predicted to stamp_ns (from the last event at or before it), filter unchanged."""
         self.process_pending()
-        stamp = _stamp(stamp_ns)
+        stamp = stamp_of(stamp_ns)
         ekf = self._ekf
         t = self._t
         if t is not None and stamp >= t:  # the usual case: from the newest event
@@ -425,8 +392,7 @@ class FusionCore:
         else:
             i = bisect_right(self._keys, (stamp, math.inf))
             snap = self._snaps[i - 1] if i > 0 else self._base
-            t, x, p, _, accel, init = snap[:6]
-            yaw_t = snap[8]
+            t, x, p, accel, init, yaw_t = snap.t, snap.x, snap.P, snap.accel, snap.init, snap.yaw_t
         if not init or t is None or stamp < t:
             raise FusionError(f"no estimate at {stamp} (not initialised or older than the history)")
         saved = ekf.x, ekf.P
@@ -458,7 +424,7 @@ class FusionCore:
 
     def stale_sensors(self, now_ns: int, timeouts: Mapping[str, float]) -> list[str]:
         """Sensors (by name) whose newest admitted stamp is older than their timeout (s), or never seen."""
-        now = _stamp(now_ns)
+        now = stamp_of(now_ns)
         out = []
         for name, timeout in timeouts.items():
             last = self._last_stamp.get(name)
@@ -475,35 +441,3 @@ class FusionCore:
         if c is None:
             c = self._counts[kind] = dict.fromkeys(OUTCOMES + REJECTIONS, 0)
         return c
-
-
-def _stamp(stamp_ns: Any) -> int:
-    if type(stamp_ns) is int:
-        return stamp_ns
-    if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, int | np.integer):
-        raise FusionError(f"stamps are integer nanoseconds, got {type(stamp_ns).__name__}")
-    return int(stamp_ns)
-
-
-def _vector(v: Any, dim: int, what: str) -> np.ndarray:
-    try:
-        a = np.asarray(v, dtype=float).reshape(-1)
-    except (TypeError, ValueError) as e:
-        raise FusionError(f"{what} is not numeric: {v!r}") from e
-    if a.shape != (dim,):
-        raise FusionError(f"{what} needs {dim} values, got shape {np.shape(v)}")
-    return a
-
-
-def _covariance(r: Any, dim: int) -> np.ndarray:
-    try:
-        a = np.asarray(r, dtype=float)
-    except (TypeError, ValueError) as e:
-        raise FusionError(f"R is not numeric: {r!r}") from e
-    if a.ndim == 0:
-        return np.eye(dim) * float(a)
-    if a.shape == (dim,):
-        return np.diag(a)
-    if a.shape != (dim, dim):
-        raise FusionError(f"R needs shape ({dim},{dim}), ({dim},) or a scalar, got {a.shape}")
-    return a if dim == 1 else 0.5 * (a + a.T)

@@ -18,9 +18,11 @@ from typing import Any
 
 import numpy as np
 
-from services.estimator.core import IMU_RATE_HZ, EstimatorCore, EstimatorSettings, Geometry
+from services.estimator.core import EstimatorCore
 from services.estimator.ekf_model import InitialSigmas
+from services.estimator.settings import IMU_RATE_HZ, EstimatorSettings, Geometry
 from services.runtime.carconfig import GNSS_PROFILES, CarConfig, ConfigError
+from services.runtime.config_section import load_section
 from services.runtime.core import ServiceCore
 from services.runtime.node import Source
 
@@ -99,46 +101,21 @@ def noise_from_config(config: CarConfig) -> dict[str, Any]:
 
 
 def settings_from_config(config: CarConfig) -> EstimatorSettings:
-    """[services.estimator] and its noise tables only: nothing the simulator draws from."""
-    noise = noise_from_config(config)
-    over = dict(config.section(SECTION))
-    over.pop("noise", None)
-    fields = {f.name: f for f in dataclasses.fields(EstimatorSettings)}
-    values: dict[str, Any] = dict(noise)
-    for key, v in over.items():
-        if key not in fields:
-            raise ConfigError(f"{SECTION}.{key}", f"unknown setting; known: {', '.join(sorted(fields))}")
-        values[key] = _coerce(key, v, values.get(key, getattr(EstimatorSettings(), key)))
-    s = EstimatorSettings(**values)
+    """[services.estimator] and its noise tables only: nothing the simulator draws from. The noise tables give
+    the values a key of [services.estimator] itself overrides (the defaults of both: EstimatorSettings)."""
+    base = EstimatorSettings(**noise_from_config(config))
+    s = load_section(config, SECTION, EstimatorSettings, base=base, skip=("noise",))
+    for f in dataclasses.fields(s):  # every number of the section is a size, a rate or a count
+        v = getattr(s, f.name)
+        if isinstance(v, dict) and not all(x > 0 for x in v.values()):
+            raise ConfigError(f"{SECTION}.{f.name}", "expected a table of positive numbers")
+        if isinstance(v, int | float) and not isinstance(v, bool) and v < 0:
+            raise ConfigError(f"{SECTION}.{f.name}", f"expected a non-negative number, got {v!r}")
     if s.output_delay_s >= s.history_s:
         raise ConfigError(f"{SECTION}.output_delay_s", "must be shorter than history_s")
     if s.gnss_bias and not (s.gnss_bias_std_m > 0.0 and s.gnss_bias_tau_s > 0.0):
         raise ConfigError(f"{SECTION}.gnss_bias_std_m", "the GNSS bias needs a positive sigma and tau")
     return s
-
-
-def _coerce(key: str, v: Any, default: Any) -> Any:
-    where = f"{SECTION}.{key}"
-    if isinstance(default, bool):
-        if not isinstance(v, bool):
-            raise ConfigError(where, f"expected true/false, got {v!r}")
-        return v
-    if isinstance(default, int | float):
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
-            raise ConfigError(where, f"expected a non-negative number, got {v!r}")
-        return type(default)(v)
-    if isinstance(default, dict):
-        if not isinstance(v, dict) or not all(isinstance(x, int | float) and x > 0 for x in v.values()):
-            raise ConfigError(where, "expected a table of positive numbers")
-        return {**default, **{k: float(x) for k, x in v.items()}}
-    if isinstance(default, InitialSigmas):
-        if not isinstance(v, dict):
-            raise ConfigError(where, "expected a table")
-        try:
-            return dataclasses.replace(default, **{k: float(x) for k, x in v.items()})
-        except TypeError as e:
-            raise ConfigError(where, str(e)) from None
-    raise ConfigError(where, "cannot be set from the config")
 
 
 def build_core(config: CarConfig, event_log: list | None = None) -> EstimatorCore:

@@ -30,7 +30,7 @@ class Smoothed:
     P_filt: np.ndarray
 
 
-def rts_smooth(events: Iterable[tuple], config: FusionConfig | None = None) -> Smoothed:
+def rts_smooth(events: Iterable[tuple], config: FusionConfig) -> Smoothed:
     """Smooth an event stream: ("imu", stamp, accel_xy, gyro_z) or (kind, stamp, z, R, sensor_params)."""
     by_key: dict[tuple, tuple] = {}
 

@@ -383,9 +383,9 @@ def test_gnss_r_is_what_the_bias_leaves_of_the_reported_std(short) -> None:
     np.testing.assert_allclose(r, [0.012**2, 0.012**2], rtol=1e-9)
 
 
-def test_invalid_gnss_std_takes_the_validating_path(short) -> None:
-    """A reported std whose square overflows gives an R FusionCore rejects ("invalid"), counted; the rest
-    is unchanged."""
+def test_invalid_gnss_std_is_rejected_before_the_filter(short) -> None:
+    """A reported std whose square overflows gives an invalid R: rejected ("invalid"), counted, by the core
+    (the filter never sees it); the rest is unchanged."""
     spec, _, records, _, states = short
     g1 = _msg_at(records, keys.GNSS_FIX.key(antenna=1), 4.0)
     bad = _changed(g1, g1.stamp + 1, pos_std=np.array([1e200, 0.02, 0.05]))
@@ -394,7 +394,7 @@ def test_invalid_gnss_std_takes_the_validating_path(short) -> None:
     out = [m for r in arrival for k, m in core.handle(r.key, decode(r.key, r.payload)) if k == STATE_KEY]
     out.extend(m for k, m in core.close() if k == STATE_KEY)
     assert core.counts["rejected.gnss1.invalid"] == 1 and core.counts["rejected"] == 1
-    assert core.fusion.counters()["gnss"]["invalid"] == 1
+    assert core.fusion.counters()["gnss"]["invalid"] == 0
     assert len(out) == len(states)
     for a, b in zip(states, out, strict=True):
         np.testing.assert_array_equal(a.x, b.x)

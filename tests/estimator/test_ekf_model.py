@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from services.common.angles import wrap
-from services.estimator.ekf import Ekf
+from services.estimator.ekf import Ekf, GatingConfig
 from services.estimator.ekf_model import (
     MEASUREMENTS,
     TH,
@@ -56,6 +56,13 @@ def numeric_jacobian(fn, x: np.ndarray, angular_rows: tuple[int, ...] = (), eps:
         cols.append(diff / (2 * eps))
     return np.array(cols).T
 
+
+
+def _noise(**kw: float) -> ProcessNoise:
+    """ProcessNoise has no defaults (EstimatorSettings holds them): zero but what a test sets."""
+    values = {"accel_density": 0.0, "q_v": 0.0, "q_r": 0.0, "q_bg": 0.0, "gnss_bias_sigma": 0.0,
+              "gnss_bias_tau_s": 1.0, **kw}
+    return ProcessNoise(**values)
 
 def test_wrap_range() -> None:
     # the project's one convention, [-pi, pi) (services/common/angles.py): the heading state uses it too
@@ -131,7 +138,7 @@ def test_gnss_bias_is_added_and_decays() -> None:
     np.testing.assert_allclose(z, [10.0 - 0.5 + 0.3, -5.0 - 0.5 - 0.2])
     z, _ = measure("yaw_rate", x, SensorMount("imu"))
     assert z[0] == pytest.approx(0.41)  # the gyro bias, not the GNSS bias
-    noise = ProcessNoise(gnss_bias_sigma=0.02, gnss_bias_tau_s=30.0)
+    noise = _noise(gnss_bias_sigma=0.02, gnss_bias_tau_s=30.0)
     a = noise.gnss_decay(3.0)
     assert a == pytest.approx(math.exp(-0.1))
     xn, f = discrete_step(x, (0.0, 0.0), 3.0, gnss_decay=a)
@@ -142,7 +149,7 @@ def test_gnss_bias_is_added_and_decays() -> None:
 @pytest.mark.parametrize("dt", [0.00125, 0.1, 30.0])
 def test_gnss_bias_keeps_its_stationary_sigma(dt: float) -> None:
     """A prediction of P = sigma^2 over any step leaves the GNSS bias's variance at sigma^2."""
-    noise = ProcessNoise(gnss_bias_sigma=0.015, gnss_bias_tau_s=60.0)
+    noise = _noise(gnss_bias_sigma=0.015, gnss_bias_tau_s=60.0)
     dim = 8
     half = noise.half_q(dim, dt)
     a = noise.gnss_decay(dt)
@@ -177,7 +184,8 @@ def test_yaw_noise_moves_heading_only_with_the_yaw_rate() -> None:
     q = yaw_rate_noise(6, dt, q_r)
     g = np.sqrt(q_r * dt) * np.array([0, 0, dt / 2, 0, 0, 1])
     np.testing.assert_allclose(q, np.multiply.outer(g, g), rtol=1e-12, atol=0)
-    ekf = Ekf(ProcessNoise(accel_density=0.0, q_v=0.0, q_r=q_r))
+    ekf = Ekf(_noise(q_r=q_r), GatingConfig(probability=0.9999, readmit_after=10), gyro_bias=False, max_dt_s=0.01,
+              gnss_bias=False)
     ekf.reset(x, np.zeros((6, 6)))
     ekf.predict(dt, (0.0, 0.0), yaw_noise_s=dt)
     assert ekf.P[5, 5] == pytest.approx(q_r * dt)

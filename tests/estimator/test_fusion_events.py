@@ -2,14 +2,21 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 from services.bench.estimator_drive import ANTENNAS, HEADING, NS, T0_NS, DriveSpec, feed, filter_config, make_drive
-from services.estimator.ekf_model import ProcessNoise, SensorMount
+from services.estimator.ekf_model import SensorMount
 from services.estimator.fusion import FusionConfig, FusionCore, FusionError
+
+BASE = filter_config(DriveSpec())  # the lower layers take no defaults (EstimatorSettings has them)
+
+
+def _with(q_r: float, **kw: object) -> FusionConfig:
+    return dataclasses.replace(BASE, noise=dataclasses.replace(BASE.noise, q_r=q_r), **kw)
 
 MS = 1_000_000
 
@@ -95,7 +102,7 @@ def test_rejections_are_counted_and_harmless(short_drive) -> None:
 
 
 def test_malformed_input_raises() -> None:
-    core = FusionCore()
+    core = FusionCore(BASE)
     with pytest.raises(FusionError):
         core.add_measurement("lidar", 1, [0.0], 1.0)
     with pytest.raises(FusionError):
@@ -113,7 +120,7 @@ def test_malformed_input_raises() -> None:
 
 
 def test_initialise_from_gnss_and_heading() -> None:
-    core = FusionCore(FusionConfig())
+    core = FusionCore(BASE)
     t = T0_NS
     core.add_imu(t, (0.0, 0.0), 0.1)
     core.add_measurement("correvit", t, [5.0, 0.0], 1e-3, {"name": "cv", "p": (1.2, 0.0)})
@@ -132,7 +139,7 @@ def test_initialise_from_gnss_and_heading() -> None:
 
 
 def test_initialise_without_heading_uses_wide_heading_sigma() -> None:
-    cfg = FusionConfig()
+    cfg = BASE
     core = FusionCore(cfg)
     core.add_measurement("gnss", T0_NS, [1.0, 2.0], 1e-4, ANTENNAS[1])
     est = core.estimate()
@@ -154,7 +161,7 @@ def test_heading_diffuses_at_the_gyros_angle_random_walk() -> None:
     """Without heading updates P_theta grows by the gyro's white noise integrated (sigma^2 / rate per second)
     however large q_r is: the yaw-rate noise enters per gyro interval (ekf_model docstring)."""
     sigma = 1.7e-3  # rad/s per sample at 800 Hz
-    cfg = FusionConfig(noise=ProcessNoise(q_r=0.5), gyro_sigma=sigma)
+    cfg = _with(0.5, gyro_sigma=sigma)
     p1 = _gyro_only(cfg, 1.0).estimate().P[2, 2]
     p2 = _gyro_only(cfg, 2.0).estimate().P[2, 2]
     assert p2 - p1 == pytest.approx(sigma**2 / 800.0, rel=0.1)
@@ -162,7 +169,7 @@ def test_heading_diffuses_at_the_gyros_angle_random_walk() -> None:
 
 def test_yaw_rate_noise_accumulates_without_the_imu() -> None:
     """An IMU outage: the yaw rate's variance keeps growing at q_r (other events add the noise)."""
-    cfg = FusionConfig(noise=ProcessNoise(q_r=0.5))
+    cfg = _with(0.5)
     core = _gyro_only(cfg, 0.1)
     p0 = core.estimate().P[5, 5]
     t = T0_NS + NS // 10
