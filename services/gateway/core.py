@@ -39,16 +39,42 @@ from services.gateway.clocksync import ClockSync, SyncQuality
 from services.gateway.commands import CommandEncoder, CommandRefused
 from services.gateway.dbc_map import DEFAULT_DBC_PATHS, DEFAULT_MAP, GatewayConfigError
 from services.gateway.decoder import CanDecoder, Decoded
-from services.runtime.config_section import check_keys
+from services.runtime.carconfig import CarConfig
+from services.runtime.config_section import load_section
 from services.runtime.core import Output, ServiceCore
 
 log = logging.getLogger("fsd.gateway")
 
-DEFAULT_LATENCY_NS = 200_000
-# the keys of [services.gateway] (these settings' and the service builder's: log replay, the clock state file)
-KEYS = ("streams", "command_allow_list", "latency_ms", "pps_latency_ms", "time_latency_ms", "clock_window",
-        "clock_min_samples", "log_file", "log_speed", "clock_state_file")
+@dataclass(frozen=True, slots=True)
+class GatewaySection:
+    """The scalar keys of [services.gateway], as written (`load_section`: unknown keys and wrong types are
+    errors naming the key). Its tables, `streams` (the signal mapping) and `command_allow_list` (a list, or a
+    table of lists per bus), are read by `GatewaySettings.from_config`."""
+
+    latency_ms: float = 0.2  # receive -> measurement time of a stream without its own latency_ms
+    pps_latency_ms: float = 0.0
+    time_latency_ms: float = 0.0
+    clock_window: int = 60  # PPS samples in the clock fit (at least 2 are used)
+    clock_min_samples: int = 3  # PPS samples before sensor frames are published
+    log_file: str = ""  # replay a CAN log instead of the buses (the service builder)
+    log_speed: float = 1.0  # its pace: 1.0 the log's timing, 0 as fast as possible
+    clock_state_file: str = ""  # where the clock fit is kept for a restart (the service builder)
+
+    def __post_init__(self) -> None:
+        for name in ("latency_ms", "pps_latency_ms", "time_latency_ms"):
+            if not 0 <= getattr(self, name) < 1e6:
+                raise ValueError(f"{name}: expected a non-negative number of milliseconds")
+        for name in ("clock_window", "clock_min_samples"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected a positive integer")
+        if self.log_speed < 0:
+            raise ValueError("log_speed: expected >= 0")
+
+
+TABLES = ("streams", "command_allow_list")  # the tables of [services.gateway] besides GatewaySection's keys
 SERVICE_KEYS = frozenset({"latency_ms"})  # per-stream keys of [services.gateway.streams.*] that are not mapping
+_DEFAULTS = GatewaySection()
+
 
 def _wheels(f: dict[str, Any]) -> Message:
     return m.WheelSpeeds(omega=np.asarray(f["omega"], dtype=float))
@@ -83,38 +109,28 @@ class GatewaySettings:
     mapping: Mapping[str, Any] = field(default_factory=lambda: DEFAULT_MAP)
     allow_list: Sequence[str | int] | Mapping[str, Sequence[str | int]] = ()
     latency_ns: Mapping[str, int] = field(default_factory=dict)
-    default_latency_ns: int = DEFAULT_LATENCY_NS
-    pps_latency_ns: int = 0
-    time_latency_ns: int = 0
-    clock_window: int = 60
-    clock_min_samples: int = 3
+    default_latency_ns: int = round(_DEFAULTS.latency_ms * 1e6)
+    pps_latency_ns: int = round(_DEFAULTS.pps_latency_ms * 1e6)
+    time_latency_ns: int = round(_DEFAULTS.time_latency_ms * 1e6)
+    clock_window: int = _DEFAULTS.clock_window
+    clock_min_samples: int = _DEFAULTS.clock_min_samples
     holdover_ns: int = 5 * NS_PER_S
 
     @classmethod
-    def from_config(cls, config: Any) -> GatewaySettings:
-        """[interfaces.can.<bus>].dbc, [services.gateway] (latencies, clock, allow-list) and
-        [services.gateway.streams.<stream>] (the mapping; DEFAULT_MAP when absent)."""
-        check_keys(config, "services.gateway", KEYS)
+    def from_config(cls, config: CarConfig) -> GatewaySettings:
+        """[interfaces.can.<bus>].dbc, [services.gateway] (`GatewaySection`: latencies, clock; the allow-list)
+        and [services.gateway.streams.<stream>] (the mapping; DEFAULT_MAP when absent)."""
+        g = load_section(config, "services.gateway", GatewaySection, skip=TABLES)
+        table = config.section("services.gateway")
         buses = config.section("interfaces.can")
         dbc_paths = {bus: config.resolve_path(f"interfaces.can.{bus}.dbc") for bus in buses}
-        g = config.section("services.gateway")
-        streams = g.get("streams") or DEFAULT_MAP
+        streams = table.get("streams") or DEFAULT_MAP
         if not isinstance(streams, Mapping) or not all(isinstance(v, Mapping) for v in streams.values()):
             raise GatewayConfigError("services.gateway.streams: expected one table per stream")
         mapping = {s: {k: v for k, v in e.items() if k not in SERVICE_KEYS} for s, e in streams.items()}
         latency = {s: _ms_to_ns(f"services.gateway.streams.{s}.latency_ms", e["latency_ms"])
                    for s, e in streams.items() if "latency_ms" in e}
-
-        def ms(key: str, default: float) -> int:
-            return _ms_to_ns(f"services.gateway.{key}", g.get(key, default))
-
-        def positive_int(key: str, default: int) -> int:
-            v = g.get(key, default)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise GatewayConfigError(f"services.gateway.{key}: expected a positive integer, got {v!r}")
-            return v
-
-        allow = g.get("command_allow_list", [])
+        allow = table.get("command_allow_list", [])
         if not isinstance(allow, list | Mapping):
             raise GatewayConfigError("services.gateway.command_allow_list: expected a list or a table of lists")
         return cls(
@@ -122,11 +138,11 @@ class GatewaySettings:
             mapping=mapping,
             allow_list=allow,
             latency_ns=latency,
-            default_latency_ns=ms("latency_ms", DEFAULT_LATENCY_NS / 1e6),
-            pps_latency_ns=ms("pps_latency_ms", 0.0),
-            time_latency_ns=ms("time_latency_ms", 0.0),
-            clock_window=max(2, positive_int("clock_window", 60)),
-            clock_min_samples=positive_int("clock_min_samples", 3),
+            default_latency_ns=round(g.latency_ms * 1e6),
+            pps_latency_ns=round(g.pps_latency_ms * 1e6),
+            time_latency_ns=round(g.time_latency_ms * 1e6),
+            clock_window=max(2, g.clock_window),
+            clock_min_samples=g.clock_min_samples,
         )
 
 

@@ -20,10 +20,11 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from services.gateway.core import GatewayCore, GatewaySettings
+from services.gateway.core import TABLES, GatewayCore, GatewaySection, GatewaySettings
 from services.gateway.dbc_map import load_dbcs
 from services.gateway.sources import BusStatus, BusWriters, CanPort, LogFileSource, merged_health
 from services.runtime.carconfig import CarConfig
+from services.runtime.config_section import load_section
 from services.runtime.node import Emit, Sink, Source
 
 BUS_KEYS = frozenset({"interface", "channel", "dbc"})
@@ -88,13 +89,13 @@ def build_core(settings: GatewaySettings, bus_health: Callable[[], Mapping[str, 
 def build(config: CarConfig) -> tuple[GatewayCore, Sequence[Source | Sink]]:
     settings = GatewaySettings.from_config(config)
     buses = config.section("interfaces.can")
-    log_file = config.get("services.gateway.log_file", str, "")
-    if log_file:
+    section = load_section(config, "services.gateway", GatewaySection, skip=TABLES)
+    if section.log_file:
         replay = LogFileSource(
             config.resolve_path("services.gateway.log_file"),
             set(buses),
             channel_map(config),
-            speed=config.get("services.gateway.log_speed", float, 1.0),
+            speed=section.log_speed,
         )
         core = build_core(settings, merged_health({"log": replay.status}))
         replay.stamp_of = core.estimate_global
@@ -107,7 +108,7 @@ def build(config: CarConfig) -> tuple[GatewayCore, Sequence[Source | Sink]]:
     for p in ports.values():
         p.stamp_of = core.estimate_global
     sources: list[Source | Sink] = [*ports.values(), BusWriters(ports)]
-    if config.get(STATE_FILE_KEY, str, ""):
+    if section.clock_state_file:
         path = config.resolve_path(STATE_FILE_KEY)
         state = load_clock_state(path)
         if state is not None:
