@@ -5,6 +5,13 @@ simulator's truth with simulated detection and state noise (services/bench/slam_
 p50/p95/max over all scans and per lap (flat across laps 2..N in localisation), map/pose accuracy against the
 truth, and a batch Levenberg-Marquardt solve of the same mapping graph (its time: what one update would cost
 if the graph were re-solved in batch; its map: the reference the incremental solution should equal).
+
+`--pipeline RECORDING` (issue #15): the update time on a real pipeline's scans instead: the recording is completed
+offline as `fsd eval` does (services/pipeline/offline.py: gateway, ins, estimator, lidar where their outputs are
+missing; SLAM's own outputs are dropped and SLAM re-run), each handle that publishes a pose timed (wall and this
+thread's CPU time, the latter less disturbed by other jobs on a shared machine), with the work per scan (iSAM2
+updates, forced relinearisations, marginal covariances: services/slam/graph.py `work`) and `fsd eval`'s SLAM
+figures. The synthetic drive's p95 is mostly localisation (9 of 10 laps); one autocross lap is all mapping.
 """
 
 from __future__ import annotations
@@ -14,11 +21,14 @@ import json
 import platform
 import sys
 import time
+from collections import Counter
 
 import numpy as np
 
+from schemas import decode, encode, keys
 from schemas.messages import ConeMap
 from services.bench.slam_drive import DriveNoise, run_core, simulate
+from services.common.record import Record
 from services.sim.track_builtin import builtin_track
 from services.slam.config import SlamConfig
 from services.slam.core import SlamCore
@@ -63,6 +73,70 @@ def bench(laps: int, seed: int, freeze: bool = True) -> dict:
     }
 
 
+def _percentiles(seconds: list[float]) -> dict[str, float]:
+    ms = np.asarray(seconds, float) * 1e3
+    if not len(ms):
+        return {"p50": float("nan"), "p95": float("nan"), "max": float("nan")}
+    return {"p50": round(float(np.percentile(ms, 50)), 3), "p95": round(float(np.percentile(ms, 95)), 3),
+            "max": round(float(ms.max()), 3)}
+
+
+def pipeline_bench(recording: str, overrides: dict | None = None) -> dict:
+    """SLAM over a recording's own scans, as `fsd eval` runs it (module doc)."""
+    from services import registry
+    from services.pipeline import offline, report
+    from services.recorder import mcap_io
+    from services.runtime import harness
+    from services.runtime.carconfig import load
+
+    config = load(None, overrides or {})
+    own = (keys.SLAM_POSE, keys.SLAM_MAP)
+    records = [r for r in mcap_io.read_records(recording) if not any(s.matches(r.key) for s in own)]
+    done = offline.run_pipeline(records, config, services=[s for s in offline.SERVICES if s != "slam"])
+    core, _ = registry.build("slam", config)
+    assert isinstance(core, SlamCore)
+    wall: list[float] = []
+    cpu: list[float] = []
+    work: Counter[str] = Counter()
+    most: Counter[str] = Counter()
+    last: Counter[str] = Counter()
+    pose_key = keys.SLAM_POSE.key()
+    outputs = []
+    for rec in harness.ordered_inputs(core, done.records):
+        msg = decode(rec.key, rec.payload)
+        t0, c0 = time.perf_counter(), time.thread_time()
+        out = core.handle_safely(rec.key, msg)
+        t1, c1 = time.perf_counter(), time.thread_time()
+        outputs.extend((k, m) for k, m in out)
+        if any(k == pose_key for k, _ in out):
+            wall.append(t1 - t0)
+            cpu.append(c1 - c0)
+            now = Counter(getattr(core.mapper.graph, "work", {})) if core.mapper is not None else last
+            for k, v in (now - last).items():
+                most[k] = max(most[k], v)
+            work, last = work + (now - last), now
+    outputs.extend(core.close())
+    recs = done.records + [Record(k, encode(m, k), m.header.stamp, m.header.stamp, 0) for k, m in outputs]
+    slam = report.slam_section(report._decoded(recs), wall)
+    return {"recording": recording, "scans": len(wall), "update_ms": _percentiles(wall),
+            "update_cpu_ms": _percentiles(cpu), "work_total": dict(work), "work_max_per_scan": dict(most),
+            "counts": {k: int(v) for k, v in core.counts.items()}, "slam": slam,
+            "machine": f"{platform.machine()} {platform.processor() or ''}".strip()}
+
+
+def print_pipeline(r: dict) -> None:
+    print(f"SLAM on the pipeline's scans: {r['recording']}, {r['scans']} scans ({r['machine']})")
+    print(f"{'':28}{'p50':>9}{'p95':>9}{'max':>9}")
+    for label, key in (("update [ms] wall", "update_ms"), ("update [ms] thread CPU", "update_cpu_ms")):
+        u = r[key]
+        print(f"{label:28}{u['p50']:>9.3f}{u['p95']:>9.3f}{u['max']:>9.3f}")
+    print(f"work per scan, max: {r['work_max_per_scan']}; total: {r['work_total']}")
+    s = r["slam"] or {}
+    print(f"map rmse {s.get('map_rmse_m')} m, landmarks {s.get('landmarks')} matched {s.get('landmarks_matched')} "
+          f"missed {s.get('landmarks_missed')} false {s.get('landmarks_false')}, pose rmse {s.get('pose_rmse_m')} m, "
+          f"poses {s.get('poses')}")
+
+
 def print_table(r: dict) -> None:
     s, b = r["slam"], r["batch_lm"]
     print(f"SLAM bench: trackdrive, {r['laps']} laps, {r['scans']} scans, seed {r['seed']} ({r['machine']})")
@@ -88,7 +162,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-freeze", action="store_true", help="keep mapping every lap (iSAM2 cost grows)")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON")
+    ap.add_argument("--pipeline", metavar="RECORDING", help="time SLAM on this recording's own scans (module doc)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="car-config override for --pipeline, VALUE as JSON where it parses")
     args = ap.parse_args(argv)
+    if args.pipeline:
+        from services.runtime.carconfig import parse_set
+
+        r = pipeline_bench(args.pipeline, parse_set(args.set))
+        if args.json:
+            print(json.dumps(r))
+        else:
+            print_pipeline(r)
+        return 0
     if args.laps < 1:
         print("fsd bench slam: --laps must be >= 1", file=sys.stderr)
         return 2

@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from collections import Counter
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -177,25 +178,29 @@ def simulate(track: Track, laps: int, noise: DriveNoise | None = None, t_max: fl
 
 @dataclass(slots=True)
 class CoreRun:
-    """What a core made of a Drive: its pose per scan, time per scan update [s], mode per scan, map messages."""
+    """What a core made of a Drive: its pose per scan, time per scan update [s], mode per scan, map messages, and
+    the mapping graph's work per cones update (services/slam/graph.py `work`: iSAM2 updates, marginals, ...)."""
 
     poses: np.ndarray
     update_s: np.ndarray
     localising: np.ndarray
     maps: list[Message]
+    work: list[Counter[str]] = field(default_factory=list)
 
 
 def run_core(core: SlamCore, drive: Drive) -> CoreRun:
     """Feed a Drive's inputs through a SlamCore in arrival order, timing each cones update."""
     poses: dict[int, np.ndarray] = {}
-    times, loc, maps = [], [], []
+    times, loc, maps, work = [], [], [], []
     cones_key, pose_key, map_key = keys.CONES.key(), keys.SLAM_POSE.key(), keys.SLAM_MAP.key()
     for key, msg in drive.inputs:
+        before = _work(core)
         t0 = time.perf_counter()
         out = core.handle(key, msg)
         if key == cones_key:
             times.append(time.perf_counter() - t0)
             loc.append(core.mode == "localisation")
+            work.append(_work(core) - before)
         for k, m in out:
             if k == pose_key:
                 poses[m.header.stamp] = m.pose
@@ -203,4 +208,8 @@ def run_core(core: SlamCore, drive: Drive) -> CoreRun:
                 maps.append(m)
     nan = np.full(3, np.nan)
     return CoreRun(np.array([poses.get(int(s), nan) for s in drive.scan_stamps]), np.array(times),
-                   np.array(loc), maps)
+                   np.array(loc), maps, work)
+
+
+def _work(core: SlamCore) -> Counter[str]:
+    return core.mapper.graph.work.copy() if core.mapper is not None else Counter()

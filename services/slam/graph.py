@@ -6,15 +6,29 @@ for the relative motion between consecutive keyframes (Gaussian), BearingRangeFa
 Huber on the whitened error, so a wrong association pulls linearly, not quadratically).
 Every factor and initial value is also kept, so the same graph can be solved in batch (Levenberg-Marquardt)
 as a reference.
+
+Work per call is counted (`work`: iSAM2 updates, forced relinearisations, marginal covariances) so that tests can
+bound the work per scan without timing it (issue #15). The landmarks' marginal covariances for a frozen map come
+from one sparse solve (`landmark_covs`), not one iSAM2 `marginalCovariance` per landmark: on the autocross lap's
+graph (290 poses, 174 landmarks) that was 0.63 s of CPU in the scan that froze the map, now ~0.06 s.
 """
 
 from __future__ import annotations
 
 import math
+from collections import Counter
 
 import gtsam
 import numpy as np
+import scipy.linalg
+import scipy.sparse
 from gtsam.symbol_shorthand import L, X
+
+from services.slam.blas import one_blas_thread
+
+# the pose block of the information matrix is block-tridiagonal (odometry between consecutive keyframes, unary
+# priors): bandwidth 5 for Pose2; a wider band (another kind of pose-pose factor) takes iSAM2's marginals instead
+MAX_POSE_BAND = 5
 
 
 def bearing_range(xy: np.ndarray, cov: np.ndarray) -> tuple[float, float, np.ndarray]:
@@ -40,6 +54,7 @@ class SlamGraph:
         self.n_poses = 0
         self.n_landmarks = 0
         self.estimate = gtsam.Values()
+        self.work: Counter[str] = Counter()  # updates, forced_relinearisations, marginals, batch_marginals
 
     # --- building ---------------------------------------------------------------------------------------------
     def add_first_pose(self, pose: np.ndarray, cov: np.ndarray) -> int:
@@ -87,8 +102,13 @@ class SlamGraph:
     def update(self, extra_iterations: int = 0) -> None:
         """Feed what was added since the last call to iSAM2 (plus extra steps that force relinearisation)."""
         self.isam.update(self._factors, self._values)
+        self.work["updates"] += 1
+        newest = gtsam.KeyGroupMap()  # a forced relinearisation re-orders the whole tree: keep the newest pose at
+        if self.n_poses:  # its root, else its marginal (every scan's pose covariance) costs ~20 ms after (#15)
+            newest.insert2(X(self.n_poses - 1), 1)
         for _ in range(extra_iterations):
-            self.isam.update(force_relinearize=True)
+            self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], newest, None, None, True)
+        self.work["forced_relinearisations"] += extra_iterations
         self._factors = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self.estimate = self.isam.calculateEstimate()
@@ -98,6 +118,7 @@ class SlamGraph:
         return np.array([p.x(), p.y(), p.theta()])
 
     def pose_cov(self, k: int) -> np.ndarray:
+        self.work["marginals"] += 1
         return np.asarray(self.isam.marginalCovariance(X(k)))
 
     def landmarks(self) -> np.ndarray:
@@ -105,13 +126,56 @@ class SlamGraph:
         return landmarks_of(self.estimate, self.n_landmarks)
 
     def landmark_cov(self, j: int) -> np.ndarray:
+        self.work["marginals"] += 1
         return np.asarray(self.isam.marginalCovariance(L(j)))
+
+    def landmark_covs(self) -> np.ndarray:
+        """(n_landmarks, 2, 2) marginal covariances of every landmark at iSAM2's linearisation point, at once.
+
+        The information matrix H = J^T J of the linearised graph, landmarks first (gtsam's key order: 'l' < 'x');
+        the poses are eliminated by a banded Cholesky solve (their block is block-tridiagonal) and the landmarks'
+        Schur complement inverted densely: O(poses + landmarks^3) instead of one Bayes-tree query per landmark."""
+        nl, npz = 2 * self.n_landmarks, 3 * self.n_poses
+        if not nl:
+            return np.zeros((0, 2, 2))
+        jac = self.isam.getFactorsUnsafe().linearize(self.isam.getLinearizationPoint()).sparseJacobian_()
+        rows, cols = jac[0].astype(np.int64) - 1, jac[1].astype(np.int64) - 1  # 1-based; the last column is b
+        if int(cols.max()) != nl + npz:  # not every variable in the graph's factors: iSAM2's own marginals
+            return np.array([self.landmark_cov(j) for j in range(self.n_landmarks)])
+        keep = cols < nl + npz
+        a = scipy.sparse.csc_matrix((jac[2][keep], (rows[keep], cols[keep])), shape=(int(rows.max()) + 1, nl + npz))
+        h = (a.T @ a).tocsc()
+        h_ll, h_pl, h_pp = h[:nl, :nl].toarray(), h[nl:, :nl], h[nl:, nl:]
+        band = _bandwidth(h_pp)
+        if band > MAX_POSE_BAND:
+            return np.array([self.landmark_cov(j) for j in range(self.n_landmarks)])
+        self.work["batch_marginals"] += 1
+        ab = np.zeros((band + 1, npz))  # upper banded storage for solveh_banded
+        for u in range(band + 1):
+            ab[band - u, u:] = h_pp.diagonal(u)
+        with one_blas_thread():
+            schur = h_ll - h_pl.T @ scipy.linalg.solveh_banded(ab, h_pl.toarray())
+            chol, info = scipy.linalg.lapack.dpotrf(schur, lower=0)
+            if info == 0:
+                inv, info = scipy.linalg.lapack.dpotri(chol, lower=0)  # the upper triangle of schur^-1
+        if info != 0:  # not positive definite (cannot happen for a graph iSAM2 solved): its own marginals
+            return np.array([self.landmark_cov(j) for j in range(self.n_landmarks)])
+        i = np.arange(self.n_landmarks) * 2
+        out = np.empty((self.n_landmarks, 2, 2))
+        out[:, 0, 0], out[:, 1, 1] = inv[i, i], inv[i + 1, i + 1]
+        out[:, 0, 1] = out[:, 1, 0] = inv[i, i + 1]
+        return out
 
     def batch_solve(self, max_iterations: int = 100) -> gtsam.Values:
         """Levenberg-Marquardt over the whole graph from the initial values (the reference solution)."""
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(max_iterations)
         return gtsam.LevenbergMarquardtOptimizer(self.all_factors, self.all_initial, params).optimize()
+
+
+def _bandwidth(m: scipy.sparse.spmatrix) -> int:
+    coo = m.tocoo()
+    return int(np.abs(coo.row - coo.col).max()) if coo.nnz else 0
 
 
 def landmarks_of(values: gtsam.Values, n: int) -> np.ndarray:

@@ -290,18 +290,19 @@ class Mapper:
     def cone_map(self, with_cov: bool, min_sightings: int = 1) -> ConeMap:
         """The confirmed landmarks (marginal covariances from iSAM2 when `with_cov`, else the running ones)."""
         keep = np.flatnonzero(np.array(self.lm.sightings, dtype=int) >= min_sightings)
-        if with_cov:
-            for j in keep:
-                self.lm.cov[j] = self.graph.landmark_cov(int(j))
+        if with_cov and len(keep):
+            self.lm.cov = self.graph.landmark_covs()  # all at once: one sparse solve (graph.landmark_covs)
         return ConeMap(ids=np.array(self.lm.ids, dtype=np.uint32)[keep], xy=self.lm.xy[keep].copy(),
                        cov=self.lm.cov[keep].copy(),
                        colour=self.lm.colours()[keep] if len(keep) else np.zeros(0, np.uint8),
                        sightings=np.array(self.lm.sightings, dtype=np.uint32)[keep])
 
     def freeze(self) -> ConeMap:
+        """Polish the graph and return the map to localise against. The pose's covariance is this scan's (from
+        `_solve`): asked again after the forced relinearisations, iSAM2 rebuilds its caches for it (~25 ms CPU
+        on the bench's lap, issue #15), to change it by the polish's few millimetres."""
         self.graph.update(self.cfg.freeze_iterations)
         self.pose = self.graph.pose(self.k)
-        self.cov = self.graph.pose_cov(self.k)
         self.lm.xy = self.graph.landmarks()
         self._merge_duplicates()
         return self.cone_map(with_cov=True, min_sightings=self.cfg.min_sightings)

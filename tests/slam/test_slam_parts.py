@@ -210,3 +210,14 @@ def test_config_table_validation():
     for key, bad in (("nope", 1), ("gate_chi2", "high"), ("confirm_sightings", 2.5), ("max_range_m", -1.0)):
         with pytest.raises(ConfigError, match=f"services.slam[.:].*{key}"):
             SlamConfig.from_config(load(None, {f"services.slam.{key}": bad}))
+
+
+def test_one_blas_thread_restores_the_thread_count():
+    from services.slam import blas
+
+    controls = blas._controls()
+    before = [get() for _, get in controls]
+    with blas.one_blas_thread():
+        assert all(get() == 1 for _, get in controls)
+        np.linalg.cholesky(np.eye(50) * 2.0)
+    assert [get() for _, get in controls] == before

@@ -97,3 +97,28 @@ def test_isam2_agrees_with_batch_levenberg_marquardt(run):
     i, j = np.array(pairs).T
     batch_rmse = np.sqrt(((batch[i] @ r.T + t - drive.cones_xy[j]) ** 2).sum(1).mean())
     assert abs(batch_rmse - rep["map_rmse_m"]) < 0.005
+
+
+def test_work_per_scan_is_bounded(run):
+    """Issue #15, the update time without timing it: no scan runs a batch step of the whole map's marginals
+    (one iSAM2 query per landmark made the freeze scan take ~1 s in `fsd eval`), and the relinearisation
+    forced at a loop closure or the freeze is bounded by the configured iterations."""
+    _, core, result, _ = run
+    cfg = core.cfg
+    work = result.work
+    assert len(work) == len(result.update_s)
+    assert max(w["marginals"] for w in work) <= 2  # the newest pose's covariance (again after the freeze's polish)
+    assert sum(w["batch_marginals"] for w in work) == 1  # the frozen map's covariances, once, in one solve
+    assert max(w["updates"] for w in work) <= 2  # the scan's own update (+ the freeze's polish)
+    assert max(w["forced_relinearisations"] for w in work) <= max(cfg.freeze_iterations, 2)
+    assert sum(w["forced_relinearisations"] > 0 for w in work) <= 3  # the closure (and the freeze): rare
+
+
+def test_frozen_map_covariances_equal_isam2_marginals(run):
+    """The frozen map's covariances from one sparse solve are iSAM2's own marginals (graph.landmark_covs)."""
+    _, core, _, _ = run
+    g = core.mapper.graph
+    batch = g.landmark_covs()
+    some = np.linspace(0, g.n_landmarks - 1, 12).astype(int)
+    own = np.array([g.landmark_cov(int(j)) for j in some])
+    np.testing.assert_allclose(batch[some], own, rtol=1e-6, atol=1e-12)
