@@ -77,6 +77,8 @@ TRUTH_ORIGIN = Stream("fsd/truth/origin", m.EnuReference, "geodetic origin of th
 HEALTH = Stream("fsd/health/{service}", m.Health)
 CLOCK = Stream("fsd/clock", m.Clock, "simulated time of the live simulator ([runtime] clock = \"sim\")")
 CAN_COMMAND = Stream("fsd/cmd/can/{bus}", m.CanCommand, "frames to send; allow-listed by the gateway")
+PLANNED_PATH = Stream("fsd/planner/path", m.PlannedPath, "the path and speed profile the car follows")
+AS_STATUS = Stream("fsd/control/status", m.AutonomousStatus, "the autonomous system's state and mission")
 CAN_TX = Stream("fsd/tx/can/{bus}", m.CanFrame,
                 "command frames the gateway wrote to a bus (encoded, allow-listed; counters and CRCs filled in)")
 

@@ -299,6 +299,30 @@ class CanCommand(Message):
     signals: dict = field(counters(), "signal name -> physical value")
 
 
+@dataclass(slots=True)
+class PlannedPath(Message):
+    """The planner's path on the SLAM map (the estimator's enu): points in driving order from the car and the speed
+    to drive at each; `finishing`: the path ends where the car is to stop (the mission's laps are done)."""
+
+    FRAME = "enu"
+    xy: np.ndarray = field(array("<f8", (-1, 2)), "[m]")
+    speed: np.ndarray = field(array("<f8", (-1,)), "[m/s]")
+    closed: bool = field(boolean(), "a whole lap: the path continues from its end to its start")
+    crossings: int = field(integer(0, U16), "timing-line crossings the planner counted")
+    finishing: bool = field(boolean())
+
+
+@dataclass(slots=True)
+class AutonomousStatus(Message):
+    """The autonomous system's state (DV_AS_State: 1 off, 2 ready, 3 driving, 4 emergency, 5 finished), its
+    mission and why it last changed."""
+
+    FRAME = "body"
+    state: int = field(integer(1, 5))
+    mission: str = field(text(32))
+    reason: str = field(text(128))
+
+
 ALL_TYPES: tuple[type[Message], ...] = tuple(
     v for v in list(globals().values()) if isinstance(v, type) and issubclass(v, Message) and v is not Message
 )

@@ -1,42 +1,41 @@
-"""The fast closed loop (issue #16, first step): the product's planner and controller drive the simulated car
-through the car's command path, faster than real time and deterministic.
+"""The fast closed loop (issue #16): the product's planner and control cores drive the simulated car through
+the car's command path, faster than real time and deterministic.
 
-Each control cycle (10 ms, the DV frames' cycle time in deploy/dbc/vehicle.dbc) the stack reads the car's state,
-plans (every 100 ms) a path through the cones seen so far (services/planner), follows it (services/control),
-and sends DV_Steer / DV_Throttle / DV_Brake / DV_Status, encoded with counters and CRCs by the gateway's command
-encoder and its allow-list. The simulated car decodes those frames (`DvActuators`, the car's actuator ECUs) into
-the vehicle model's demands, whose actuators have their own lag and rate limits.
+Every control cycle (10 ms, the DV frames' cycle in deploy/dbc/vehicle.dbc) `ControlCore.tick` publishes
+DV_Steer / DV_Throttle / DV_Brake / DV_Status CanCommands; the gateway core encodes them (allow-list, counter,
+CRC) into CAN frames, which the simulated car decodes (`DvActuators`, its actuator ECUs) into the vehicle
+model's demands (whose actuators lag and rate-limit). `PlannerCore` plans every 100 ms from the map. Both cores
+run in an `InProcessStack`: each message to every subscriber but its producer, in order.
 
-Perception is idealised in this step, and says so in the report: the state is the simulator's truth and the
-cones seen are the true cones within `view_m` and `fov_deg` of the car, remembered once seen. The stack's own
-estimator, LiDAR and SLAM in the loop are the next step. The stack knows nothing else of the track: laps are
-counted at the big orange cones it sees (the timing line), and after the mission's laps it stops
-`stop_after_m` past the line.
+Perception: ideal (`TruthFeed`: the truth as the state, the true cones within view as the map; physics alone,
+for fast tests) or the stack's own (`StackLoop`, `fsd sim --driver stack`: the simulator's raw streams through
+gateway, ins, estimator, lidar and slam in-process; the cores locate the car on the SLAM map with SLAM's pose
+and the estimator's odometry). The cores know nothing else of the track: the planner counts laps at the big
+orange cones it sees and, after the mission's laps, ends its path `stop_after_m` past the line.
 """
 
 from __future__ import annotations
 
+import copy
 import itertools
 import math
 from collections import Counter, deque
 from collections.abc import Iterator
-from dataclasses import dataclass, field
-from typing import Protocol
+from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
-from schemas import Message, decode, encode, keys
-from schemas.enums import ConeColour
+from schemas import Header, Message, decode, encode, keys
+from schemas import messages as m
 from services import registry
-from services.common.posebuffer import PoseBuffer
 from services.common.record import Record
-from services.control.actuation import CarModel, dv_requests, emergency_requests
-from services.control.as_state import AsState, AutonomousSystem
-from services.control.pursuit import PathFollower
-from services.gateway.commands import DEFAULT_ALLOW_LIST, CommandEncoder
+from services.common.timebase import SIM_EPOCH_NS
+from services.control.as_state import AsState
+from services.control.core import ControlCore, ControlSettings
 from services.gateway.dbc_map import DEFAULT_DBC_PATHS, load_dbcs
-from services.planner.boundaries import midline, resample
-from services.planner.speed_profile import SpeedLimits, speed_profile
+from services.planner.core import PlannerCore, PlannerSettings
+from services.planner.speed_profile import SpeedLimits
 from services.runtime.carconfig import CarConfig
 from services.runtime.core import SeqStamper, ServiceCore
 from services.sim.scenario import Scenario, TruthSample
@@ -44,11 +43,12 @@ from services.sim.track import Track
 from services.sim.vehicle import Command, VehicleParams, VehicleState, kinematics_at
 
 CONTROL_PERIOD_NS = 10_000_000
-PLAN_PERIOD_NS = 100_000_000
 CONE_RADIUS = 0.114  # small cone base 228 mm
 FOOTPRINT = (-1.55, 0.75, 0.71)  # body frame (origin: the IMU, 0.45 m ahead of the CoG): rear tyres' back edge, front
 # wing, half the front track plus half a tyre [m]
 DRIVEN = ("acceleration", "autocross", "trackdrive")  # skidpad's figure eight: not yet
+IDEAL = "ideal (truth state, true cones in view)"
+OWN = "stack (SLAM pose + estimator odometry, SLAM map; LiDAR, GNSS, IMU, CAN simulated)"
 
 
 @dataclass(frozen=True)
@@ -59,93 +59,15 @@ class LoopParams:
     crossing_m: float = 3.0  # the car within this of the timing line's centre: a crossing
 
 
-Pose = tuple[float, float, float, float]  # x, y, yaw of the body origin, v_x
-
-
-class Perception(Protocol):
-    """What the driving stack knows: its pose and the cones (in its own frame), and when its last state came."""
-
-    label: str
-    arrived_ns: int  # control time at which the newest state arrived (the watchdog's input)
-
-    def observe(self, t_ns: int, st: VehicleState) -> tuple[Pose | None, np.ndarray, np.ndarray]: ...
-
-
-class IdealPerception:
-    """The simulator's truth as the state, the true cones within view as the map, remembered once seen."""
-
-    label = "ideal (truth state, true cones in view)"
-
-    def __init__(self, track: Track, loop: LoopParams) -> None:
-        self.track, self.loop = track, loop
-        self.seen = np.zeros(len(track.cones_xy), bool)
-        self.arrived_ns = 0
-
-    def observe(self, t_ns: int, st: VehicleState) -> tuple[Pose | None, np.ndarray, np.ndarray]:
-        (x, y), (vx, _), _ = kinematics_at(st, (0.0, 0.0))
-        d = self.track.cones_xy - (x, y)
-        dist = np.hypot(d[:, 0], d[:, 1])
-        bearing = np.arctan2(d[:, 1], d[:, 0]) - st.yaw
-        ahead = np.abs(np.remainder(bearing + math.pi, 2 * math.pi) - math.pi) <= math.radians(self.loop.fov_deg)
-        self.seen |= (dist <= self.loop.view_m) & ahead
-        self.arrived_ns = t_ns
-        return (x, y, st.yaw, vx), self.track.cones_xy[self.seen], self.track.colours[self.seen]
-
-
-class StackPerception:
-    """The stack's own: where the car is on the SLAM map, as SLAM's last pose carried forward by the
-    estimator's odometry since (REP 105: map -> odom -> body; the estimator's enu position follows GNSS, whose
-    error wanders metres against the map), the estimator's state until SLAM has a pose; the SLAM map as the
-    cones. Fed by an `InProcessStack` on the simulator's raw streams."""
-
-    label = "stack (SLAM pose + estimator odometry, SLAM map; LiDAR, GNSS, IMU, CAN simulated)"
-
-    def __init__(self, stack: InProcessStack, epoch_ns: int) -> None:
-        self.stack, self.epoch_ns = stack, epoch_ns
-        self.arrived_ns = 0
-        self.states = PoseBuffer(horizon_s=3.0, max_extrapolation_s=0.25)
-        self._stamp: int | None = None
-
-    def observe(self, t_ns: int, st: VehicleState) -> tuple[Pose | None, np.ndarray, np.ndarray]:
-        state = self.stack.latest.get(keys.STATE.key())
-        cmap = self.stack.latest.get(keys.SLAM_MAP.key())
-        xy = cmap.xy if cmap is not None else np.zeros((0, 2))
-        colour = cmap.colour if cmap is not None else np.zeros(0, np.uint8)
-        if state is None:
-            return None, xy, colour
-        if state.header.stamp != self._stamp:
-            self._stamp, self.arrived_ns = state.header.stamp, t_ns
-            self.states.add(state.header.stamp, state.x[:3], state.x[3:6])
-        now = self.epoch_ns + t_ns
-        odom_now = self.states.at(now, "odom")
-        if odom_now is None:
-            return None, xy, colour
-        pose = self.stack.latest.get(keys.SLAM_POSE.key())
-        odom_then = self.states.at(pose.header.stamp, "odom") if pose is not None else None
-        if odom_then is None:  # no SLAM pose yet (or an old one): the estimator's own
-            enu = self.states.at(now, "enu")
-            base, rel = enu.pose, np.zeros(3)
-        else:
-            base, rel = np.asarray(pose.pose, float), _relative(odom_then.pose, odom_now.pose)
-        c, s = math.cos(base[2]), math.sin(base[2])
-        x, y = base[0] + c * rel[0] - s * rel[1], base[1] + s * rel[0] + c * rel[1]
-        return (x, y, base[2] + rel[2], float(state.x[3])), xy, colour
-
-
-def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """b in the frame of a (x, y, yaw)."""
-    c, s = math.cos(a[2]), math.sin(a[2])
-    dx, dy = b[0] - a[0], b[1] - a[1]
-    return np.array([c * dx + s * dy, -s * dx + c * dy, b[2] - a[2]])
-
-
 class InProcessStack:
-    """The car's services in one process: each record goes to every core that subscribes to its key (never back
+    """The car's services in one process: each message goes to every core that subscribes to its key (never back
     to the core that made it, as the nodes subscribe), their outputs in turn, first in first out: the live
     system without transport delay, deterministic. `latest` holds the newest message of each key."""
 
-    def __init__(self, config: CarConfig, services: tuple[str, ...] = registry.DEFAULT_UP) -> None:
+    def __init__(self, config: CarConfig, services: tuple[str, ...] = registry.DEFAULT_UP,
+                 extra: tuple[tuple[str, ServiceCore], ...] = ()) -> None:
         self.cores: list[tuple[str, ServiceCore]] = [(n, registry.build(n, config)[0]) for n in services]
+        self.cores.extend(extra)
         self._subs: dict[str, list[tuple[str, ServiceCore]]] = {}
         self.latest: dict[str, Message] = {}
         self.outputs: Counter = Counter()
@@ -158,7 +80,11 @@ class InProcessStack:
 
     def feed(self, rec: Record) -> list[tuple[str, Message]]:
         """One record through the services; every output it caused, in order."""
-        queue: deque[tuple[str, Message, str]] = deque([(rec.key, decode(rec.key, rec.payload), "")])
+        return self.publish(rec.key, decode(rec.key, rec.payload), "")
+
+    def publish(self, key: str, msg: Message, source: str) -> list[tuple[str, Message]]:
+        """A message from `source` ("": from outside) through the services; the outputs it caused, in order."""
+        queue: deque[tuple[str, Message, str]] = deque([(key, msg, source)])
         out: list[tuple[str, Message]] = []
         while queue:
             key, msg, source = queue.popleft()
@@ -170,6 +96,89 @@ class InProcessStack:
                         out.append((okey, omsg))
                         queue.append((okey, omsg, name))
         return out
+
+
+class TruthFeed:
+    """Ideal perception: each control cycle the simulator's truth as the state, and the true cones within
+    `view_m` / `fov_deg` of the car (remembered once seen) as the map, published into the stack."""
+
+    def __init__(self, track: Track, loop: LoopParams) -> None:
+        self.track, self.loop = track, loop
+        self.seen = np.zeros(len(track.cones_xy), bool)
+
+    def __call__(self, stack: InProcessStack, now_ns: int, st: VehicleState) -> list[tuple[str, Message]]:
+        (x, y), (vx, vy), _ = kinematics_at(st, (0.0, 0.0))
+        d = self.track.cones_xy - (x, y)
+        dist = np.hypot(d[:, 0], d[:, 1])
+        bearing = np.arctan2(d[:, 1], d[:, 0]) - st.yaw
+        ahead = np.abs(np.remainder(bearing + math.pi, 2 * math.pi) - math.pi) <= math.radians(self.loop.fov_deg)
+        seen = self.seen | ((dist <= self.loop.view_m) & ahead)
+        out: list[tuple[str, Message]] = []
+        if (seen != self.seen).any():
+            self.seen = seen
+            n = int(seen.sum())
+            cmap = m.ConeMap(header=Header(now_ns, 0, "enu"), ids=np.flatnonzero(seen).astype(np.uint32),
+                             xy=self.track.cones_xy[seen], cov=np.zeros((n, 2, 2)),
+                             colour=self.track.colours[seen].astype(np.uint8), sightings=np.ones(n, np.uint32))
+            out += stack.publish(keys.SLAM_MAP.key(), cmap, "")
+        state = m.VehicleState(header=Header(now_ns, 0, "enu"), x=np.array([x, y, st.yaw, vx, vy, st.r]),
+                               cov=np.eye(6) * 1e-6, flags=0, newest_age_ns=0, accel=np.zeros(2))
+        return out + stack.publish(keys.STATE.key(), state, "")
+
+
+class LoopDriver:
+    """The scenario's commander: every control period the control core's tick, through the gateway core's
+    command encoder, as CAN frames to the car's actuators (`DvActuators`); `outputs` keeps what the cycle
+    published, for the recording."""
+
+    def __init__(self, stack: InProcessStack, control: ControlCore, actuators: DvActuators, epoch_ns: int,
+                 feed: TruthFeed | None = None) -> None:
+        self.stack, self.control, self.actuators, self.epoch_ns, self.feed = stack, control, actuators, epoch_ns, feed
+        self._next = 0
+        self._command = Command(0.0, 0.0, actuators.p.brake_torque_max)
+        self.outputs: list[tuple[str, Message]] = []
+        self.frames = 0
+
+    def __call__(self, t_ns: int, st: VehicleState) -> Command:
+        if t_ns < self._next:
+            return self._command
+        self._next += CONTROL_PERIOD_NS
+        now = self.epoch_ns + t_ns
+        if self.feed is not None:
+            self.feed(self.stack, now, st)
+        for key, msg in self.control.tick(now):
+            self.outputs.append((key, msg))
+            for okey, omsg in self.stack.publish(key, msg, "control"):
+                self.outputs.append((okey, omsg))
+                if keys.CAN_TX.matches(okey):
+                    frame = cast(m.CanFrame, omsg)
+                    self.actuators.on_frame(frame.arbitration_id, bytes(frame.data))
+                    self.frames += 1
+        self._command = self.actuators.command()
+        return self._command
+
+
+DRIVERLESS_COMMANDS = ("DV_Throttle", "DV_Steer", "DV_Brake", "DV_Status")  # what the control core sends
+
+
+def driving_config(config: CarConfig) -> CarConfig:
+    """The car config with the gateway's command path open for the driving stack's frames when the config left
+    it closed (deploy/car.toml's default: the gateway sends nothing it is not told to)."""
+    if config.get("services.gateway.command_allow_list", (list, dict), []):
+        return config
+    data = copy.deepcopy(config.data)
+    data.setdefault("services", {}).setdefault("gateway", {})["command_allow_list"] = list(DRIVERLESS_COMMANDS)
+    return CarConfig(data, config.path)
+
+
+def driving_cores(mission: str, laps: int, limits: SpeedLimits | None = None,
+                  loop: LoopParams | None = None) -> tuple[PlannerCore, ControlCore]:
+    loop = loop or LoopParams()
+    lim = limits or SpeedLimits()
+    planner = PlannerCore(PlannerSettings(mission=mission, laps=laps, stop_after_m=loop.stop_after_m,
+                                          crossing_m=loop.crossing_m, a_lat=lim.a_lat, a_accel=lim.a_accel,
+                                          a_brake=lim.a_brake, v_max=lim.v_max))
+    return planner, ControlCore(ControlSettings(mission=mission))
 
 
 class DvActuators:
@@ -202,113 +211,6 @@ class DvActuators:
         brake_pa = v["DV_Brake_Req"] * 1e5
         return Command(math.radians(v["DV_Steer_AngleReq"]), v["DV_Throttle_Req"] / 100.0 * p.drive_torque_max,
                        brake_pa * p.brake_gain_front / p.brake_split_front)
-
-
-@dataclass
-class StackDriver:
-    """The product's driving stack on a `Perception` (module doc); the scenario's commander."""
-
-    perception: Perception
-    mission: str
-    laps: int
-    actuators: DvActuators
-    car: CarModel = field(default_factory=CarModel)
-    limits: SpeedLimits = field(default_factory=SpeedLimits)
-    loop: LoopParams = field(default_factory=LoopParams)
-
-    def __post_init__(self) -> None:
-        self.follower = PathFollower()
-        self.encoder = CommandEncoder(load_dbcs(DEFAULT_DBC_PATHS), DEFAULT_ALLOW_LIST)
-        self.system = AutonomousSystem()
-        self._next_control = 0
-        self._next_plan = 0
-        self._command = Command(0.0, 0.0, 500.0)
-        self.crossings = 0
-        self._near_line = False
-        self._finish_xy: np.ndarray | None = None
-        self._cones = (np.zeros((0, 2)), np.zeros(0))
-        self.emergencies = 0
-
-    def __call__(self, t_ns: int, st: VehicleState) -> Command:
-        if t_ns < self._next_control:
-            return self._command
-        self._next_control += CONTROL_PERIOD_NS
-        pose, *cones = self.perception.observe(t_ns, st)
-        self._cones = (cones[0], cones[1])
-        sysm = self.system
-        if pose is None:  # no state yet: the system is not armed, the brakes hold
-            self._send({**emergency_requests(self.car), "DV_Status": {"DV_AS_State": float(int(sysm.state))}})
-            return self._command
-        x, y, yaw, vx = pose
-        if sysm.state is AsState.OFF:
-            sysm.arm(self.mission, t_ns)
-        sysm.on_state(self.perception.arrived_ns, valid=True)
-        sysm.go(t_ns)
-        was = sysm.state
-        sysm.check(t_ns)
-        if sysm.state is AsState.EMERGENCY and was is not AsState.EMERGENCY:
-            self.emergencies += 1
-        self._count_laps(x, y)
-        if sysm.state is AsState.DRIVING and t_ns >= self._next_plan:
-            self._next_plan = t_ns + PLAN_PERIOD_NS
-            self._plan(x, y, yaw, vx)
-        requests = self._requests(x, y, yaw, vx)
-        if self._finish_xy is not None and abs(vx) < 0.05:
-            sysm.finished(t_ns, standstill=True)
-        self._send({**requests, "DV_Status": {"DV_AS_State": float(int(sysm.state))}})
-        return self._command
-
-    def _send(self, requests: dict[str, dict[str, float]]) -> None:
-        """Each request through the gateway's command encoder (allow-list, counter, CRC) to the car's side."""
-        for name, signals in requests.items():
-            _, ident, data = self.encoder.encode({"bus": "vehicle", "message": name, "signals": signals})
-            self.actuators.on_frame(ident, data)
-        self._command = self.actuators.command()
-
-    def _lines(self) -> list[np.ndarray]:
-        """Centres of the seen big-orange pairs (the timing lines)."""
-        xy, colour = self._cones
-        big = xy[colour == ConeColour.BIG_ORANGE]
-        centres: list[list[np.ndarray]] = []
-        for c in big:
-            for group in centres:
-                if np.hypot(*(group[0] - c)) < 6.0:
-                    group.append(c)
-                    break
-            else:
-                centres.append([c])
-        return [np.mean(g, axis=0) for g in centres]
-
-    def _count_laps(self, x: float, y: float) -> None:
-        near = next((c for c in self._lines() if np.hypot(c[0] - x, c[1] - y) < self.loop.crossing_m), None)
-        if near is not None and not self._near_line:
-            self.crossings += 1
-            needed = 2 if self.mission == "acceleration" else self.laps + 1
-            if self.crossings >= needed and self._finish_xy is None:
-                self._finish_xy = near
-        self._near_line = near is not None
-
-    def _plan(self, x: float, y: float, yaw: float, vx: float) -> None:
-        xy, colour = self._cones
-        path = midline(xy, colour, np.array([x, y]), yaw)
-        if len(path) < 2:
-            return
-        path = resample(np.vstack([[x, y], path]))
-        if self._finish_xy is not None:  # stop stop_after_m past the line
-            s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
-            past = float(np.hypot(*(self._finish_xy - (x, y))))
-            path = path[s <= max(self.loop.stop_after_m - past, 1.0)]
-            if len(path) < 2:
-                path = np.vstack([[x, y], [x + math.cos(yaw), y + math.sin(yaw)]])
-        self.follower.set_path(path, speed_profile(path, False, self.limits, v_start=max(vx, 0.0)), closed=False)
-
-    def _requests(self, x: float, y: float, yaw: float, vx: float) -> dict[str, dict[str, float]]:
-        if self.system.state is AsState.EMERGENCY:
-            return emergency_requests(self.car)
-        req = self.follower.request(x, y, yaw, vx) if self.system.state is AsState.DRIVING else None
-        if req is None or self.system.state is AsState.FINISHED:
-            return dv_requests(self.car, 0.0, -3.0, vx) if vx > 0.05 else emergency_requests(self.car)
-        return dv_requests(self.car, req.steer, req.accel, vx)
 
 
 @dataclass
@@ -388,9 +290,9 @@ def _crossed(line, a: tuple[float, float], b: tuple[float, float]) -> bool:
 def run_closed_loop(track: Track, mission: str, driver: str = "stack", laps: int | None = None,
                     t_max_s: float = 900.0, loop: LoopParams | None = None, limits: SpeedLimits | None = None,
                     perception: str = "ideal", config: CarConfig | None = None, seed: int = 0) -> LoopResult:
-    """One run. `driver`: "stack" (the product's) or "truth" (the simulator's reference driver on its line);
-    `perception` (stack only): "ideal" (truth state and cones, physics alone: fast) or "stack" (the simulator's
-    sensors through the car's services in-process: gateway, ins, estimator, lidar, slam)."""
+    """One run. `driver`: "stack" (the product's planner and control) or "truth" (the simulator's reference
+    driver on its line); `perception` (stack only): "ideal" (the truth as state and map, physics alone: fast) or
+    "stack" (the simulator's sensors through gateway, ins, estimator, lidar, slam in-process)."""
     if mission not in DRIVEN:
         raise ValueError(f"mission {mission!r}: the closed loop drives {', '.join(DRIVEN)} so far")
     if driver not in ("stack", "truth"):
@@ -399,35 +301,35 @@ def run_closed_loop(track: Track, mission: str, driver: str = "stack", laps: int
         raise ValueError(f"perception {perception!r}: expected ideal or stack")
     laps = track.laps if laps is None else laps
     loop = loop or LoopParams()
-    params = VehicleParams()
-    score = Score(track)
+    from services.runtime import carconfig
 
-    def driver_for(seen: Perception) -> StackDriver:
-        return StackDriver(seen, mission, laps, DvActuators(params), limits=limits or SpeedLimits(), loop=loop)
-
+    config = driving_config(config or carconfig.load())
     if perception == "stack" and driver == "stack":
-        from services.runtime import carconfig
-
-        run = StackLoop(config or carconfig.load(), track, mission, laps, seed=seed, t_max_s=t_max_s, loop=loop,
-                        limits=limits)
+        run = StackLoop(config, track, mission, laps, seed=seed, t_max_s=t_max_s, loop=loop, limits=limits)
         for _ in run.records():
             pass
         return run.result()
-    stack_driver = driver_for(IdealPerception(track, loop)) if driver == "stack" else None
-    sc = Scenario(track, laps, params, commander=stack_driver)
+    params = VehicleParams()
+    score = Score(track)
+    commander = None
+    if driver == "stack":
+        planner, control = driving_cores(mission, laps, limits, loop)
+        stack = InProcessStack(config, ("gateway",), (("planner", planner), ("control", control)))
+        commander = LoopDriver(stack, control, DvActuators(params), SIM_EPOCH_NS, TruthFeed(track, loop))
+    sc = Scenario(track, laps, params, commander=commander)
     sample: TruthSample = sc.sample()
     k_max = round(t_max_s / sc.dt)
     while sc.k < k_max and not sample.done:
         sample = sc.step()
         if sc.k % 5 == 0:  # 200 Hz, the truth's rate in a recording
             score.add(sample.t_ns, sample.x, sample.y, sample.yaw, sample.vx, sample.ay)
-    return score.result(mission, driver, bool(sample.done), stack_driver.emergencies if stack_driver else 0,
-                        sample.t_ns / 1e9, stack_driver.perception.label if stack_driver else "truth")
+    return score.result(mission, driver, bool(sample.done), commander.control.emergencies if commander else 0,
+                        sample.t_ns / 1e9, IDEAL if commander else "truth")
 
 
 class StackLoop:
     """The closed loop on the stack's own perception around a SimEngine (`fsd sim --driver stack`): the
-    simulator's records, the services' outputs among them, and the mission's figures from the truth."""
+    simulator's records, every service output among them, and the mission's figures from the truth."""
 
     def __init__(self, config: CarConfig, track: Track, mission: str, laps: int, seed: int = 0,
                  faults: object = None, lidar: bool = True, t_max_s: float = 900.0, loop: LoopParams | None = None,
@@ -437,34 +339,43 @@ class StackLoop:
         if mission not in DRIVEN:
             raise ValueError(f"mission {mission!r}: the closed loop drives {', '.join(DRIVEN)} so far")
         self.mission = mission
-        self.stack = InProcessStack(config)
+        config = driving_config(config)
+        planner, self.control = driving_cores(mission, laps, limits, loop)
+        self.stack = InProcessStack(config, registry.DEFAULT_UP, (("planner", planner), ("control", self.control)))
         self.engine = SimEngine(config, track, laps, seed=seed, lidar=lidar, faults=faults,  # type: ignore[arg-type]
                                 t_max_s=t_max_s, commander=self._command)
-        self.driver = StackDriver(StackPerception(self.stack, self.engine.epoch_ns), mission, laps,
-                                  DvActuators(VehicleParams()), limits=limits or SpeedLimits(),
-                                  loop=loop or LoopParams())
+        self.driver = LoopDriver(self.stack, self.control, DvActuators(VehicleParams()), self.engine.epoch_ns)
         self.score = Score(track)
 
     def _command(self, t_ns: int, st: VehicleState) -> Command:
         return self.driver(t_ns, st)
 
     def records(self) -> Iterator[Record]:
-        """What `fsd sim -o` writes, plus each service output (log time: the input's; seq per key)."""
+        """What `fsd sim -o` writes, plus each service output (log time: the input's or the control cycle's;
+        seq per key)."""
         from services.sim.engine import to_records
 
         seq = SeqStamper()
         truth_key = keys.TRUTH_STATE.key()
+
+        def encoded(outputs: list[tuple[str, Message]], log_time: int) -> Iterator[Record]:
+            for key, msg in outputs:
+                seq.stamp(key, msg)
+                yield Record(key, encode(msg, key), msg.header.stamp, max(log_time, msg.header.stamp),
+                             msg.header.seq)
+
         for rec in to_records(self.engine):
+            if self.driver.outputs:  # the control cycles run while the simulator stepped to this record
+                yield from encoded(self.driver.outputs, rec.log_time)
+                self.driver.outputs = []
             yield rec
             if rec.key == truth_key:
                 ts = decode(rec.key, rec.payload)
                 self.score.add(rec.stamp, *ts.pose, float(ts.vel[0]), float(ts.accel[1]))
                 continue
-            for key, msg in self.stack.feed(rec):
-                seq.stamp(key, msg)
-                yield Record(key, encode(msg, key), msg.header.stamp, rec.log_time, msg.header.seq)
+            yield from encoded(self.stack.feed(rec), rec.log_time)
+        yield from encoded(self.driver.outputs, self.engine.epoch_ns + self.engine.scenario.t_ns)
 
     def result(self) -> LoopResult:
         sc = self.engine.scenario
-        return self.score.result(self.mission, "stack", sc.done, self.driver.emergencies, sc.t_ns / 1e9,
-                                 self.driver.perception.label)
+        return self.score.result(self.mission, "stack", sc.done, self.control.emergencies, sc.t_ns / 1e9, OWN)

@@ -105,3 +105,67 @@ def test_watchdog_trips_within_its_bound(fault, reason):
         if fault != "pose":
             s.on_pose(t)
     assert s.reason == reason and (t - last) / NS == pytest.approx(bound, abs=0.002)
+
+
+def _state(stamp: int, x: float, y: float = 0.0, yaw: float = 0.0, vx: float = 5.0):
+    from schemas import Header
+    from schemas import messages as m
+
+    return m.VehicleState(header=Header(stamp, 0, "enu"), x=np.array([x, y, yaw, vx, 0.0, 0.0]),
+                          cov=np.eye(6) * 1e-6, flags=0, newest_age_ns=0, accel=np.zeros(2))
+
+
+def test_control_core_ticks_the_dv_commands_and_the_status():
+    from schemas import Header, keys
+    from schemas import messages as m
+    from services.control.core import ControlCore, ControlSettings
+
+    core = ControlCore(ControlSettings(mission="autocross"))
+    assert [k for k, _ in core.tick(0)][:4] == [keys.CAN_COMMAND.key("vehicle")] * 4  # no state: brakes held
+    path_xy = np.stack([np.arange(0.0, 60.0), np.zeros(60)], 1)
+    core.handle(keys.PLANNED_PATH.key(), m.PlannedPath(header=Header(0), xy=path_xy, speed=np.full(60, 8.0),
+                                                        closed=False, crossings=0, finishing=False))
+    states = []
+    for i in range(700):  # 7 s at 100 Hz: armed, READY 5 s, then DRIVING
+        t = i * 10_000_000
+        core.handle(keys.STATE.key(), _state(t, 0.05 * i))
+        out = core.tick(t)
+        states += [msg.state for k, msg in out if k == keys.AS_STATUS.key()]
+    assert states == [AsState.READY, AsState.DRIVING]  # OFF went with the first tick
+    cmds = {msg.message: msg.signals for k, msg in out if k == keys.CAN_COMMAND.key("vehicle")}
+    assert set(cmds) == {"DV_Steer", "DV_Throttle", "DV_Brake", "DV_Status"}
+    assert cmds["DV_Status"]["DV_AS_State"] == AsState.DRIVING and cmds["DV_Throttle"]["DV_Throttle_Req"] > 0
+    assert abs(cmds["DV_Steer"]["DV_Steer_AngleReq"]) < 0.01  # on the line
+    out = core.tick(7_200_000_000)  # no state for 210 ms: the watchdog
+    status = [msg for k, msg in out if k == keys.AS_STATUS.key()]
+    assert status and status[0].state == AsState.EMERGENCY and status[0].reason == "state stale"
+    cmds = {msg.message: msg.signals for k, msg in out if k == keys.CAN_COMMAND.key("vehicle")}
+    assert cmds["DV_Brake"]["DV_Brake_Req"] == CarModel().brake_max_bar and cmds["DV_Throttle"]["DV_Throttle_Req"] == 0
+
+
+def test_planner_core_plans_from_the_map_and_counts_the_timing_line():
+    from schemas import Header, keys
+    from schemas import messages as m
+    from schemas.enums import ConeColour
+    from services.planner.core import PlannerCore, PlannerSettings
+
+    xs = np.arange(1, 16) * 4.0
+    cones = np.vstack([np.stack([xs, np.full(15, 1.75)], 1), np.stack([xs, np.full(15, -1.75)], 1),
+                       [[20.0, 1.75], [20.0, -1.75]]])
+    colour = np.array([ConeColour.BLUE] * 15 + [ConeColour.YELLOW] * 15 + [ConeColour.BIG_ORANGE] * 2, np.uint8)
+    keep = ~np.isclose(cones[:, 0], 20.0) | (colour == ConeColour.BIG_ORANGE)  # the line's pair replaces two
+    cones, colour = cones[keep], colour[keep]
+    n = len(cones)
+    core = PlannerCore(PlannerSettings(mission="acceleration", plan_period_s=0.1))
+    core.handle(keys.SLAM_MAP.key(), m.ConeMap(header=Header(0), ids=np.arange(n, dtype=np.uint32), xy=cones,
+                                               cov=np.zeros((n, 2, 2)), colour=colour,
+                                               sightings=np.ones(n, np.uint32)))
+    paths = []
+    for i in range(400):  # 4 s at 100 Hz, 8 m/s along the straight
+        out = core.handle(keys.STATE.key(), _state(i * 10_000_000, 0.08 * i, vx=8.0))
+        paths += [msg for _, msg in out]
+    assert len(paths) == 40  # one per plan period
+    first = paths[0]
+    assert first.xy[0, 0] == 0.0 and first.xy[-1, 0] > 55.0 and np.max(np.abs(first.xy[:, 1])) < 1e-9
+    assert first.speed[0] == 8.0 and first.speed[-1] == 0.0
+    assert core.crossings == 1 and paths[-1].crossings == 1 and not paths[-1].finishing  # passed the start line

@@ -84,6 +84,8 @@ PUBLISHERS: dict[str, set[str]] = {
     keys.CLOCK.template: {"sim"},
     keys.CAN_COMMAND.template: set(),  # no commanding service yet; never the laptop
     keys.CAN_TX.template: {"gateway"},
+    keys.PLANNED_PATH.template: set(),  # planner and control run in-process (fsd sim --driver stack) so far
+    keys.AS_STATUS.template: set(),
 }
 
 
