@@ -28,7 +28,8 @@ def cmd_service(args: argparse.Namespace) -> int:
     clock.attach(session)
     logging.getLogger("fsd.clock").info("clock: %s", "simulated time (fsd/clock)" if clock.name == "sim"
                                         else "wall (host clock)")
-    node = Node(core, session, sources=sources, name=args.name, block=not args.drop, clock=clock)
+    block = not args.drop and config.get("runtime.congestion", str, "block") == "block"
+    node = Node(core, session, sources=sources, name=args.name, block=block, clock=clock)
     # what exists now (modules, config, DBC tables, the core) lives as long as the process: frozen, the
     # cyclic collector stops traversing it on every full collection (shorter pauses on the message path)
     gc.collect()

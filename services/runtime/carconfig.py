@@ -167,6 +167,8 @@ class CarConfig:
         if self.get("runtime.clock", str, "wall") not in ("wall", "sim"):  # services/runtime/clock.py
             raise ConfigError("runtime.clock", f"expected wall or sim, got {self.get('runtime.clock')!r}")
         self.get("runtime.clock_file", str, "")
+        if self.get("runtime.congestion", str, "block") not in ("block", "drop"):  # services/runtime/node.py
+            raise ConfigError("runtime.congestion", f"expected block or drop, got {self.get('runtime.congestion')!r}")
 
     def _cad_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         xyz = self.vector(f"mounting.{name}.cad_xyz", 3)
