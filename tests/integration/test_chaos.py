@@ -28,6 +28,7 @@ RECOVERY_WALL_S = 8.0  # and wall seconds, on a loaded 2-core machine (about 0.4
 RESTART_COSTS = ("estimator.position_rmse_m", "estimator.vx_rmse_mps", "estimator.vy_rmse_mps",
                  "estimator.heading_rmse_deg", "estimator.nees_mean", "slam.map_rmse_m", "slam.update_p50_ms",
                  "slam.update_p99_ms")
+SLAM_UNREGISTERED_COSTS = ("slam.landmarks_false", "slam.pose_rmse_m", "slam.landmarks_missed")
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +84,13 @@ def test_the_report_names_each_outage_and_judges_the_rest(chaos) -> None:
     assert rep["live"]["counts"]["excluded_s"] > 0
     assert rep["failures"] == [], rep["failures"]
     comp = rep["comparison"]
-    worse = [n for n in comp["worse"] if n not in RESTART_COSTS]
+    costs = RESTART_COSTS
+    if rep["live"]["health"]["slam"]["counts"].get("map_restore_unmatched"):
+        # a slow restart (a loaded machine: SLAM's outage 1.2 s instead of ~0.4) let the car drive past the kept
+        # map: its first scan did not register, the new cones start in the estimator's frame (services/slam/
+        # core.py module doc), counted, and the SLAM figures pay for it
+        costs += SLAM_UNREGISTERED_COSTS
+    worse = [n for n in comp["worse"] if n not in costs]
     assert worse == [], {n: comp["figures"][n] for n in worse}
     for name in ("lidar.precision", "lidar.position_error_median_m", "lidar.recall", "lidar.scans", "slam.poses",
                  "estimator.states", "estimator.yaw_rate_rmse_dps"):
