@@ -12,7 +12,9 @@ Truth is interpolated (linearly, heading unwrapped) at each estimate's stamp; es
 time span, before initialisation (NOT_INITIALISED) or in the first `settle_s` after it are not scored, nor those
 inside `exclude` (the report's outage windows, services/pipeline/outages.py).
 Figures per track: RMSE and max of position (m), heading (deg), v_x, v_y (m/s), yaw rate (deg/s), and the
-mean NEES over the 6 states where a covariance exists (a consistent filter gives about 6).
+mean NEES over the 6 states where a covariance exists (a consistent filter gives about 6). With the smoother, the
+estimator's "heading_bound_ratio" (heading_bound_ratio()): the heading RMSE over the smoother's that the models
+themselves predict; the target is heading RMSE <= 1.1 x smoother heading RMSE x that ratio (issue #15).
 """
 
 from __future__ import annotations
@@ -163,6 +165,17 @@ def score(track: Track, truth: Truth, settle_from_ns: int | None = None,
     return figures, series
 
 
+def heading_bound_ratio(filt: dict[str, np.ndarray], smooth: dict[str, np.ndarray]) -> float | None:
+    """sqrt(mean P_theta of the filter / mean P_theta of the RTS smoother), each over its scored samples
+    (score()'s series; None without both covariances). For a linear Gaussian model with matched noise the
+    Kalman filter is the best causal estimator, so no causal filter beats the smoother by less than this ratio
+    on average: the heading's target is relative to it, not to the smoother alone."""
+    if "sigma3" not in filt or "sigma3" not in smooth or not len(filt["sigma3"]) or not len(smooth["sigma3"]):
+        return None
+    var = [float(np.mean(np.square(s["sigma3"][:, 2] / 3.0))) for s in (filt, smooth)]
+    return math.sqrt(var[0] / var[1]) if var[1] > 0.0 else None
+
+
 def _rms(a: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(a))))
 
@@ -273,6 +286,10 @@ def evaluate(records: Iterable[Record], core: EstimatorCore | None = None, confi
             continue
         base[name], series[name] = score(tr, truth, settle_from, exclude)
     report["baselines"] = base
+    if "smoother" in series:
+        ratio = heading_bound_ratio(ser, series["smoother"])
+        if ratio is not None:
+            fig["heading_bound_ratio"] = ratio
     if keep_series:
         report["_series"] = series
         report["_tracks"] = tracks
@@ -301,6 +318,7 @@ def _message_counts(msgs: dict[str, list], core: EstimatorCore | None) -> dict:
 
 METRICS = (("position_rmse_m", "position RMSE [m]"), ("position_max_m", "position max [m]"),
            ("heading_rmse_deg", "heading RMSE [deg]"), ("heading_max_deg", "heading max [deg]"),
+           ("heading_bound_ratio", "heading bound (x smoother)"),
            ("vx_rmse_mps", "v_x RMSE [m/s]"), ("vy_rmse_mps", "v_y RMSE [m/s]"),
            ("yaw_rate_rmse_dps", "yaw rate RMSE [deg/s]"), ("nees_mean", "NEES mean (6 dof)"),
            ("samples", "samples"))
@@ -318,11 +336,27 @@ def format_table(report: dict) -> str:
             v = cols[n].get(key)
             cells.append(f"{'-':>14}" if v is None else f"{v:>14.4g}" if isinstance(v, float) else f"{v:>14}")
         lines.append(f"{label:<{w0}}" + "".join(cells))
+    check = heading_check(report)
+    if check:
+        lines.append(check)
     refs = report.get("enu_refs", 1)
     lines.append(f"(source: {report['source']}, frames {report['frames']}"
                  + (f" ({refs} ENU origins, each estimate scored in its own)" if refs > 1 else "")
                  + f", first {report['settle_s']} s after initialisation not scored, span {report['span_s']} s)")
     return "\n".join(lines)
+
+
+def heading_check(report: dict, tolerance: float = 1.1) -> str:
+    """One line: the heading RMSE against the models' bound (tolerance x smoother RMSE x heading_bound_ratio);
+    empty without the smoother."""
+    est, sm = report["estimator"], report.get("baselines", {}).get("smoother", {})
+    ratio, h, h_sm = est.get("heading_bound_ratio"), est.get("heading_rmse_deg"), sm.get("heading_rmse_deg")
+    if ratio is None or h is None or not h_sm:
+        return ""
+    limit = tolerance * h_sm * ratio
+    return (f"heading RMSE {h:.4g} deg = {h / h_sm:.3f}x the smoother's; the models' bound (sqrt(mean P_theta "
+            f"filter / smoother)) {ratio:.3f}x, target <= {tolerance:g} x {ratio:.3f} x {h_sm:.4g} = {limit:.4g} "
+            f"deg: {'met' if h <= limit else 'NOT met'}")
 
 
 def public(report: dict) -> dict:

@@ -64,6 +64,21 @@ def test_better_than_raw_gnss_and_near_the_smoother(nominal) -> None:
     assert est["vx_rmse_mps"] < 0.005 and est["yaw_rate_rmse_dps"] < 0.5
 
 
+def test_heading_within_the_models_bound(nominal) -> None:
+    """heading_bound_ratio = sqrt(mean P_theta filter / smoother) over the scored samples, in the JSON and the
+    table; the heading RMSE within 1.1x of the smoother's times it."""
+    _, _, rep = nominal
+    est, sm = rep["estimator"], rep["baselines"]["smoother"]
+    ser = rep["_series"]
+    var = [np.mean(np.square(ser[n]["sigma3"][:, 2] / 3.0)) for n in ("estimator", "smoother")]
+    assert est["heading_bound_ratio"] == pytest.approx(math.sqrt(var[0] / var[1]), rel=1e-12)
+    assert 1.2 < est["heading_bound_ratio"] < 2.0  # the filter's P_theta above the smoother's
+    assert est["heading_rmse_deg"] <= 1.1 * sm["heading_rmse_deg"] * est["heading_bound_ratio"]
+    assert "heading_bound_ratio" in json.loads(json.dumps(public(rep)))["estimator"]
+    table = format_table(rep)
+    assert "heading bound (x smoother)" in table and ": met" in table
+
+
 def test_ins_baseline_frames(nominal) -> None:
     """The recording's INS solution is truth + 0.1 m east and a 0.5 deg yaw error in VectorNav convention."""
     _, _, rep = nominal
@@ -82,6 +97,7 @@ def test_nees_consistent() -> None:
         rep = evaluate(to_records(make_drive(spec)), core=EstimatorCore(settings_for(spec), GEOMETRY),
                        smoother=False)
         nees.append(rep["estimator"]["nees_mean"])
+        assert "heading_bound_ratio" not in rep["estimator"]  # no smoother, no bound
     assert 0.7 * 6 <= float(np.mean(nees)) <= 1.3 * 6, nees
 
 
