@@ -142,6 +142,10 @@ class _Converter:
             return from_ros.brake_pressure(ros, stamp, tm.joints)
         if s == "lidar":
             return from_ros.point_cloud(ros, stamp, tm.rotation, header_s)
+        if s in ("ouster_lidar", "ouster_imu"):
+            return from_ros.ouster_packet(ros, stamp, tm.topic)
+        if s == "ouster_metadata":
+            return from_ros.ouster_metadata(ros, stamp, tm.topic)
         if s == "can":
             return from_ros.can_frame(ros, stamp, tm.bus or "")
         if s == "truth":

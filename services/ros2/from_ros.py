@@ -9,6 +9,7 @@ error frame) gives None.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -204,6 +205,27 @@ def point_cloud(ros: Any, stamp: int, r: np.ndarray, header_s: float) -> m.Point
         intensity=(intensity[keep].astype(np.float32) if intensity is not None else np.zeros(n, np.float32)),
         ring=(ring[keep].astype(np.uint16) if ring is not None else np.zeros(n, np.uint16)),
         time_offset_ns=_time_offsets(rec, header_s)[keep])
+
+
+def ouster_packet(ros: Any, stamp: int, topic: str) -> m.RawPacket:
+    """ouster_sensor_msgs/PacketMsg -> RawPacket: the UDP payload as the sensor sent it, received at `stamp`
+    (the bag's time: the message has no header), for the lidar service to decode like a live packet."""
+    data = bytes(np.asarray(ros.buf, np.uint8))
+    if not data:
+        raise ConvertError("empty Ouster packet")
+    return m.RawPacket(header=_header(stamp, "raw"), source=f"ros2:{topic}"[:64], data=data, rx_time_ns=int(stamp))
+
+
+def ouster_metadata(ros: Any, stamp: int, topic: str) -> m.SensorMetadata:
+    """std_msgs/String holding the sensor's metadata JSON (ouster-ros's /ouster/metadata) -> SensorMetadata;
+    whether its layout is one the lidar reads is the lidar's to say (services.lidar.ouster_meta)."""
+    try:
+        doc = json.loads(ros.data)
+    except ValueError as e:
+        raise ConvertError(f"Ouster metadata is not JSON ({e})") from None
+    if not isinstance(doc, dict):
+        raise ConvertError("Ouster metadata is not a JSON object")
+    return m.SensorMetadata(header=_header(stamp, "raw"), source=f"ros2:{topic}"[:64], json=ros.data)
 
 
 def can_frame(ros: Any, stamp: int, bus: str) -> m.CanFrame | None:

@@ -7,7 +7,8 @@
 
     [topics."/imu/data"]
     sensor = "imu"                  # imu | gnss1 | gnss2 | enu_ref | heading | correvit | wheels | steering
-                                    # | brakes | lidar | can | truth
+                                    # | brakes | lidar | ouster_lidar | ouster_imu | ouster_metadata | can
+                                    # | truth
     rpy_deg = [0.0, 0.0, 0.0]       # optional: the message frame's axes in the schema frame (imu: body,
                                     # correvit: the Correvit's, lidar: the LiDAR's); roll, pitch, yaw
     [topics."/gps/fix"]
@@ -21,6 +22,13 @@
     [topics."/wheels"]              # sensor_msgs/JointState
     sensor = "wheels"               # velocities (rad/s); steering: position (rad); brakes: effort (Pa)
     joints = ["fl", "fr", "rl", "rr"]   # optional: the joint names (default: the export's, wheel_fl ...)
+
+    [topics."/ouster/lidar_packets"]  # ouster-ros's raw packets (ouster_sensor_msgs/PacketMsg) and its
+    sensor = "ouster_lidar"           # metadata (std_msgs/String): the lidar service decodes them as it
+    [topics."/ouster/imu_packets"]    # does the sensor's UDP packets (stamped with the bag's receive time:
+    sensor = "ouster_imu"             # PacketMsg has no header)
+    [topics."/ouster/metadata"]
+    sensor = "ouster_metadata"
 
     [topics."/can0/rx"]
     sensor = "can"
@@ -62,6 +70,9 @@ SENSORS: dict[str, tuple[tuple[str, ...], str]] = {
     "steering": ((t.JOINT_STATE,), keys.STEERING.key()),
     "brakes": ((t.JOINT_STATE,), keys.BRAKES.key()),
     "lidar": ((t.POINT_CLOUD2,), keys.LIDAR_POINTS.key()),
+    "ouster_lidar": ((t.OUSTER_PACKET,), keys.RAW_OUSTER_LIDAR.key()),
+    "ouster_imu": ((t.OUSTER_PACKET,), keys.RAW_OUSTER_IMU.key()),
+    "ouster_metadata": ((t.STRING,), keys.RAW_OUSTER_META.key()),
     "can": ((t.CAN_FRAME,), keys.RAW_CAN.template),
     "truth": ((t.ODOMETRY,), keys.TRUTH_STATE.key()),
 }

@@ -1,5 +1,6 @@
 """The ROS 2 message types both directions use: ROS 2 Jazzy's standard definitions (rosbags' type store) plus
-can_msgs/msg/Frame (ros2_socketcan's and ros_canopen's CAN frame), which no standard store has."""
+can_msgs/msg/Frame (ros2_socketcan's and ros_canopen's CAN frame) and ouster_sensor_msgs/msg/PacketMsg
+(ouster-ros's raw lidar and IMU packets), which no standard store has."""
 
 from __future__ import annotations
 
@@ -23,6 +24,10 @@ uint8 dlc
 uint8[8] data
 """
 
+OUSTER_PACKET = "ouster_sensor_msgs/msg/PacketMsg"  # ouster-ros: /ouster/lidar_packets, /ouster/imu_packets
+OUSTER_PACKET_MSG = "uint8[] buf\n"
+STRING = "std_msgs/msg/String"  # ouster-ros: /ouster/metadata (the sensor's metadata JSON, latched)
+
 IMU = "sensor_msgs/msg/Imu"
 NAV_SAT_FIX = "sensor_msgs/msg/NavSatFix"
 POINT_CLOUD2 = "sensor_msgs/msg/PointCloud2"
@@ -37,6 +42,7 @@ TF = "tf2_msgs/msg/TFMessage"
 def store() -> Typestore:
     ts = get_typestore(STORE)
     ts.register(get_types_from_msg(CAN_FRAME_MSG, CAN_FRAME))
+    ts.register(get_types_from_msg(OUSTER_PACKET_MSG, OUSTER_PACKET))
     return ts
 
 
