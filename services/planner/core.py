@@ -22,10 +22,12 @@ from schemas import messages as m
 from schemas.enums import ConeColour
 from services.common.localise import MapLocaliser
 from services.planner.boundaries import midline, resample
+from services.planner.skidpad import Skidpad, fit_frame
 from services.planner.speed_profile import SpeedLimits, speed_profile
 from services.runtime.core import Output, ServiceCore
 
 MISSIONS = ("acceleration", "skidpad", "autocross", "trackdrive")
+REFIT_UNTIL_M = 3.0  # skidpad: the layout is refitted to the cones until the car is this close to the crossing
 
 
 @dataclass(frozen=True, slots=True)
@@ -41,6 +43,7 @@ class PlannerSettings:
     a_accel: float = 8.0
     a_brake: float = 12.0
     v_max: float = 20.0
+    horizon_m: float = 40.0  # skidpad: how much of the figure eight each path carries
 
     def __post_init__(self) -> None:
         if self.mission not in MISSIONS:
@@ -71,6 +74,7 @@ class PlannerCore(ServiceCore):
         self.crossings = 0
         self._near_line = False
         self.finish_xy: np.ndarray | None = None
+        self.skidpad: Skidpad | None = None
         self.on(keys.STATE, self._on_state)
         self.on(keys.SLAM_POSE, self._on_pose)
         self.on(keys.SLAM_MAP, self._on_map)
@@ -93,16 +97,21 @@ class PlannerCore(ServiceCore):
         pose = self.localiser.pose_at(stamp)
         if pose is None:
             return ()
-        self._count_laps(pose)
+        skidpad = self.settings.mission == "skidpad"
+        if not skidpad:
+            self._count_laps(pose)
         if self._next_plan is not None and stamp < self._next_plan:
             return ()
         self._next_plan = stamp + round(self.settings.plan_period_s * 1e9)
-        path = self.plan(pose, float(msg.x[3]))
+        path = self.plan_skidpad(pose, float(msg.x[3])) if skidpad else self.plan(pose, float(msg.x[3]))
         if path is None:
             return ()
         xy, speed = path
+        if skidpad and self.skidpad is not None:
+            self.crossings = self.skidpad.crossings
+        finishing = self.skidpad.finishing if skidpad and self.skidpad is not None else self.finish_xy is not None
         out = m.PlannedPath(header=Header(stamp, 0, "enu"), xy=xy, speed=speed, closed=False,
-                            crossings=self.crossings, finishing=self.finish_xy is not None)
+                            crossings=self.crossings, finishing=finishing)
         return [(keys.PLANNED_PATH.key(), out)]
 
     def _count_laps(self, pose: np.ndarray) -> None:
@@ -127,6 +136,28 @@ class PlannerCore(ServiceCore):
             path = path[s <= max(self.settings.stop_after_m - past, 1.0)]
             if len(path) < 2:
                 path = np.vstack([[x, y], [x + math.cos(yaw), y + math.sin(yaw)]])
+        return path, speed_profile(path, False, self.settings.limits, v_start=max(vx, 0.0))
+
+
+    def plan_skidpad(self, pose: np.ndarray, vx: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """Skidpad: the rule book's figure eight (skidpad.py), fitted to the cones until the car reaches the
+        crossing (from the car's place on each refit), then kept; the path is the next `horizon_m` of it from the
+        car's progress."""
+        car = np.asarray(pose[:2], float)
+        sp = self.skidpad
+        if sp is None or sp.entry_m - sp.s[sp.i] > REFIT_UNTIL_M:
+            frame = fit_frame(*self.cones, car)
+            if frame is None:
+                return None if sp is None else self._skidpad_path(sp, car, pose, vx)
+            sp = self.skidpad = Skidpad(frame, car, self.settings.stop_after_m)
+        return self._skidpad_path(sp, car, pose, vx)
+
+    def _skidpad_path(self, sp: Skidpad, car: np.ndarray, pose: np.ndarray, vx: float
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        sp.advance(car)
+        path = sp.ahead(self.settings.horizon_m)
+        if len(path) < 2:
+            path = np.vstack([car, car + (math.cos(pose[2]), math.sin(pose[2]))])
         return path, speed_profile(path, False, self.settings.limits, v_start=max(vx, 0.0))
 
 

@@ -46,7 +46,7 @@ CONTROL_PERIOD_NS = 10_000_000
 CONE_RADIUS = 0.114  # small cone base 228 mm
 FOOTPRINT = (-1.55, 0.75, 0.71)  # body frame (origin: the IMU, 0.45 m ahead of the CoG): rear tyres' back edge, front
 # wing, half the front track plus half a tyre [m]
-DRIVEN = ("acceleration", "autocross", "trackdrive")  # skidpad's figure eight: not yet
+DRIVEN = ("acceleration", "skidpad", "autocross", "trackdrive")
 IDEAL = "ideal (truth state, true cones in view)"
 OWN = "stack (SLAM pose + estimator odometry, SLAM map; LiDAR, GNSS, IMU, CAN simulated)"
 
