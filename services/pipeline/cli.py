@@ -18,9 +18,10 @@ from pathlib import Path
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from services.recorder.mcap_io import read_records
+    from services.recorder.mcap_io import read_metadata, read_records
 
     records = read_records(args.recording)  # a bad file: RecordingError (one line, exit 2) before the imports
+    metadata = read_metadata(args.recording)
     from services.pipeline.compare import format_rerun, rerun_report
     from services.pipeline.report import EvalError, format_report, full_report, public
     from services.runtime import carconfig
@@ -30,7 +31,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     run = rerun_report if args.rerun else full_report
     try:
         report = run(records, config, plots_dir=args.plots, settle_s=args.settle,
-                     smoother=not args.no_smoother, progress=progress)
+                     smoother=not args.no_smoother, progress=progress, metadata=metadata)
     except EvalError as e:
         print(f"fsd eval: {e}", file=sys.stderr)
         return 2

@@ -208,16 +208,18 @@ def combine(live: dict, offline: dict, tolerance: float = TOLERANCE, windows: li
 
 
 def rerun_report(records: Iterable[Record], config: CarConfig | None = None, plots_dir: str | Path | None = None,
-                 settle_s: float = 2.0, smoother: bool = True, progress: Progress | None = None) -> dict:
+                 settle_s: float = 2.0, smoother: bool = True, progress: Progress | None = None,
+                 metadata: dict[str, str] | None = None) -> dict:
     """The live section, the offline re-run from the raw keys, their comparison and the failures (module doc).
-    Plots (plots_dir) are of the live estimate. EvalError when there is no truth, or no estimate offline."""
+    Plots (plots_dir) are of the live estimate. EvalError when there is no truth, or no estimate offline. With
+    `metadata`: the live section's "mission" (the recording as driven; report.full_report)."""
     from services.runtime import carconfig
 
     config = config if config is not None else carconfig.load()
     recs = list(records)
     windows = outages.find(recs)
     exclude = outages.exclusion(windows)
-    live = live_report(recs, config, plots_dir=plots_dir, settle_s=settle_s, exclude=exclude)
+    live = live_report(recs, config, plots_dir=plots_dir, settle_s=settle_s, exclude=exclude, metadata=metadata)
     offline = full_report(raw_only(recs), config, settle_s=settle_s, smoother=smoother, progress=progress,
                           exclude=exclude)
     return combine(live, offline, windows=windows)

@@ -4,7 +4,8 @@ full_report completes the recording first (stages whose outputs are missing run 
 the recording exactly as recorded (no stage runs, no estimator core, no smoother) and adds the services'
 recorded health counts (`fsd eval --rerun` / `fsd run` put the two side by side: services.pipeline.compare).
 
-Sections: "estimator" and "baselines" (services.estimator.eval.evaluate), "lidar" when the recording has
+Sections: "estimator" and "baselines" (services.estimator.eval.evaluate; with the recording's metadata also
+"mission" and "baselines"."truth_driver": services.pipeline.mission), "lidar" when the recording has
 detections and true cones (services.lidar.lidar_eval), "slam" when it has SLAM output and truth
 (services.slam.eval), and "pipeline" (what ran, per service counts). SLAM poses and the true cones are
 compared in the estimator's enu frame, the truth carried over as in the estimator's evaluation; update times
@@ -151,13 +152,14 @@ SCORED = tuple(s for st in STAGES for s in st.outputs)
 
 def full_report(records: Iterable[Record], config: CarConfig | None = None, plots_dir: str | Path | None = None,
                 settle_s: float = 2.0, smoother: bool = True, progress: Progress | None = None,
-                exclude: Exclude | None = None) -> dict:
+                exclude: Exclude | None = None, metadata: dict[str, str] | None = None) -> dict:
     """Every section for one recording (module doc); EvalError when there is no truth or no estimate.
 
     exclude None: the outage windows of what the recording holds (a live run's outputs: the stages that run
     offline have none) are found, left out and listed under "outages". With plots_dir, the estimator's plots are
     written there (paths under "plots"); the report then also holds numpy attachments ("_series", ...):
-    `public(report)` is the JSON-ready part."""
+    `public(report)` is the JSON-ready part. With `metadata` (the recording's, mcap_io.read_metadata): the
+    "mission" section and the truth driver's baseline (services.pipeline.mission)."""
     from services.runtime import carconfig
 
     config = config if config is not None else carconfig.load()
@@ -168,11 +170,15 @@ def full_report(records: Iterable[Record], config: CarConfig | None = None, plot
                     exclude=outages.exclusion(windows) if windows is not None else exclude)
     if windows is not None:
         report["outages"] = windows
+    if metadata is not None:
+        from services.pipeline.mission import add_mission
+
+        add_mission(report, records, metadata, plots_dir)
     return report
 
 
 def live_report(records: Iterable[Record], config: CarConfig | None = None, plots_dir: str | Path | None = None,
-                settle_s: float = 2.0, exclude: Exclude = ()) -> dict:
+                settle_s: float = 2.0, exclude: Exclude = (), metadata: dict[str, str] | None = None) -> dict:
     """The recording scored exactly as recorded: the estimator's section from its STATE (none: no section,
     "estimator_error" says why), lidar from its CONES, slam from its poses and map; no core runs (so no
     smoother baseline). "pipeline" says every stage was not run; "health" holds the recorded health counts.
@@ -185,6 +191,10 @@ def live_report(records: Iterable[Record], config: CarConfig | None = None, plot
     report = _score(comp, config, plots_dir, settle_s, smoother=False, live=True, exclude=exclude)
     report["health"] = health_counts(recs)
     report["sim_lag_max_s"], report["sim_clock"] = sim_lag(recs)
+    if metadata is not None:  # as in full_report
+        from services.pipeline.mission import add_mission
+
+        add_mission(report, recs, metadata, plots_dir)
     return report
 
 
@@ -362,12 +372,17 @@ def _pipeline_lines(p: dict) -> list[str]:
 def format_report(report: dict, pipeline: bool = True) -> str:
     """The estimator table (estimator's format_table), then short LiDAR, SLAM and pipeline tables."""
     parts = ["\n".join(outages.section(report["outages"]))] if report.get("outages") else []
-    parts += [format_table(report) if "estimator" in report else
+    estimator_baselines = {k: v for k, v in report.get("baselines", {}).items() if k != "truth_driver"}
+    parts += [format_table({**report, "baselines": estimator_baselines}) if "estimator" in report else
              f"estimator: no figures ({report.get('estimator_error', 'no estimate')})"]
     if "lidar" in report:
         parts.append("\n".join(_lidar_table(report["lidar"])))
     if "slam" in report:
         parts.append("\n".join(_slam_table(report["slam"])))
+    if "mission" in report or "mission_error" in report:
+        from services.pipeline.mission import format_mission
+
+        parts.append("\n".join(format_mission(report)))
     if pipeline and "pipeline" in report:
         parts.append("\n".join(_pipeline_lines(report["pipeline"])))
     return "\n\n".join(parts)

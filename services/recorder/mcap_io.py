@@ -271,6 +271,33 @@ def _records(layout: Layout, topics: list[str] | None) -> Iterator[Record]:
             yield Record(channel.topic, msg.data, msg.publish_time, msg.log_time, msg.sequence)
 
 
+def read_metadata(path: str | os.PathLike, name: str = "fsd") -> dict[str, str]:
+    """The recording's metadata record `name` (McapSink's `metadata`: what made it, e.g. `fsd sim`'s track, laps,
+    seed, mission, driver); {} without one. A closed file: from its summary's index; an unclosed one: the records
+    before its first chunk (McapSink writes the metadata there)."""
+    from mcap.reader import StreamReader
+    from mcap.records import Chunk, Metadata
+
+    layout = open_recording(path)
+    with open(layout.path, "rb") as f:
+        if layout.summary.metadata_indexes:
+            try:
+                for meta in _Indexed(f, layout.summary).iter_metadata():
+                    if meta.name == name:
+                        return dict(meta.metadata)
+            except Exception:  # a damaged index: the linear read below
+                f.seek(0)
+        try:
+            for rec in StreamReader(f, skip_magic=False, emit_chunks=True).records:
+                if isinstance(rec, Metadata) and rec.name == name:
+                    return dict(rec.metadata)
+                if isinstance(rec, Chunk):
+                    break
+        except Exception:  # cut or damaged before the first chunk: no metadata
+            pass
+    return {}
+
+
 def record_from_sample(key: str, payload: bytes, recv_ns: int) -> Record:
     """Build a Record from a received payload; an undecodable header keeps stamp = receive time."""
     try:

@@ -92,7 +92,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     next_report = t0 + 1.0
     meta = {"track": args.track, "laps": len(engine.scenario.line.lap_s),
-            "seed": args.seed, "lidar": engine.lidar_enabled, "faults": ";".join(args.fault)}
+            "seed": args.seed, "lidar": engine.lidar_enabled, "faults": ";".join(args.fault),
+            "driver": args.driver, "mission": loop.mission if loop is not None else engine.track.discipline}
     last_t = engine.epoch_ns
     with McapSink(args.output, compression=args.compression, metadata=meta) as sink:
         for rec in (loop.records() if loop is not None else to_records(engine)):

@@ -17,7 +17,6 @@ orange cones it sees and, after the mission's laps, ends its path `stop_after_m`
 from __future__ import annotations
 
 import copy
-import itertools
 import math
 from collections import Counter, deque
 from collections.abc import Iterator
@@ -39,13 +38,11 @@ from services.planner.speed_profile import SpeedLimits
 from services.runtime.carconfig import CarConfig
 from services.runtime.core import SeqStamper, ServiceCore
 from services.sim.scenario import Scenario, TruthSample
+from services.sim.score import LoopResult, Score
 from services.sim.track import Track
 from services.sim.vehicle import Command, VehicleParams, VehicleState, kinematics_at
 
 CONTROL_PERIOD_NS = 10_000_000
-CONE_RADIUS = 0.114  # small cone base 228 mm
-FOOTPRINT = (-1.55, 0.75, 0.71)  # body frame (origin: the IMU, 0.45 m ahead of the CoG): rear tyres' back edge, front
-# wing, half the front track plus half a tyre [m]
 DRIVEN = ("acceleration", "autocross", "trackdrive")  # skidpad's figure eight: not yet
 IDEAL = "ideal (truth state, true cones in view)"
 OWN = "stack (SLAM pose + estimator odometry, SLAM map; LiDAR, GNSS, IMU, CAN simulated)"
@@ -213,80 +210,6 @@ class DvActuators:
                        brake_pa * p.brake_gain_front / p.brake_split_front)
 
 
-@dataclass
-class LoopResult:
-    mission: str
-    driver: str
-    completed: bool
-    cones_hit: int
-    emergency_stops: int
-    lap_times_s: list[float]
-    cross_track_rmse_m: float
-    peak_lat_accel_mps2: float
-    time_s: float
-    perception: str = "ideal (truth state, true cones in view)"
-
-    def summary(self) -> dict:
-        return {"mission": self.mission, "driver": self.driver, "completed": self.completed,
-                "cones_hit": self.cones_hit, "emergency_stops": self.emergency_stops,
-                "lap_times_s": [round(t, 3) for t in self.lap_times_s],
-                "cross_track_rmse_m": round(self.cross_track_rmse_m, 4),
-                "peak_lat_accel_mps2": round(self.peak_lat_accel_mps2, 3), "time_s": round(self.time_s, 3),
-                "perception": self.perception}
-
-
-def _distance_to_polyline(p: np.ndarray, poly: np.ndarray, closed: bool) -> float:
-    a = poly if not closed else np.vstack([poly, poly[:1]])
-    u, v = a[:-1], a[1:]
-    uv = v - u
-    t = np.clip(np.einsum("ij,ij->i", p - u, uv) / np.maximum(np.einsum("ij,ij->i", uv, uv), 1e-12), 0, 1)
-    q = u + t[:, None] * uv
-    return float(np.min(np.hypot(*(q - p).T)))
-
-
-class Score:
-    """The run's figures from the truth at the body origin (every sample given to `add`)."""
-
-    def __init__(self, track: Track) -> None:
-        self.track = track
-        self.hit = np.zeros(len(track.cones_xy), bool)
-        self.crossings: list[int] = []
-        self.errors: list[float] = []
-        self.peak = 0.0
-        self._last: tuple[float, float] | None = None
-        self._n = 0
-
-    def add(self, t_ns: int, x: float, y: float, yaw: float, vx: float, ay: float) -> None:
-        if self._last is not None and any(_crossed(line, self._last, (x, y)) for line in self.track.timing_lines):
-            self.crossings.append(t_ns)
-        self._last = (x, y)
-        self.peak = max(self.peak, abs(ay))
-        self._n += 1
-        if self._n % 2:
-            return
-        c, s = math.cos(yaw), math.sin(yaw)
-        d = self.track.cones_xy - (x, y)
-        lx, ly = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
-        rear, front, half = FOOTPRINT
-        self.hit |= (lx >= rear - CONE_RADIUS) & (lx <= front + CONE_RADIUS) & (np.abs(ly) <= half + CONE_RADIUS)
-        if abs(vx) > 1.0:
-            self.errors.append(_distance_to_polyline(np.array([x, y]), self.track.centreline, self.track.closed))
-
-    def result(self, mission: str, driver: str, completed: bool, emergencies: int, t_s: float,
-               perception: str) -> LoopResult:
-        times = [(b - a) / 1e9 for a, b in itertools.pairwise(self.crossings)]
-        rmse = float(np.sqrt(np.mean(np.square(self.errors)))) if self.errors else math.nan
-        return LoopResult(mission, driver, completed, int(self.hit.sum()), emergencies, times, rmse, self.peak, t_s,
-                          perception)
-
-
-def _crossed(line, a: tuple[float, float], b: tuple[float, float]) -> bool:
-    if not line.signed_distance(*a) < 0.0 <= line.signed_distance(*b):
-        return False
-    along = -(b[0] - line.centre[0]) * math.sin(line.heading) + (b[1] - line.centre[1]) * math.cos(line.heading)
-    return abs(along) <= line.half_width
-
-
 def run_closed_loop(track: Track, mission: str, driver: str = "stack", laps: int | None = None,
                     t_max_s: float = 900.0, loop: LoopParams | None = None, limits: SpeedLimits | None = None,
                     perception: str = "ideal", config: CarConfig | None = None, seed: int = 0) -> LoopResult:
@@ -310,7 +233,7 @@ def run_closed_loop(track: Track, mission: str, driver: str = "stack", laps: int
             pass
         return run.result()
     params = VehicleParams()
-    score = Score(track)
+    score = Score.of(track)
     commander = None
     if driver == "stack":
         planner, control = driving_cores(mission, laps, limits, loop)
@@ -345,7 +268,7 @@ class StackLoop:
         self.engine = SimEngine(config, track, laps, seed=seed, lidar=lidar, faults=faults,  # type: ignore[arg-type]
                                 t_max_s=t_max_s, commander=self._command)
         self.driver = LoopDriver(self.stack, self.control, DvActuators(VehicleParams()), self.engine.epoch_ns)
-        self.score = Score(track)
+        self.score = Score.of(track)
 
     def _command(self, t_ns: int, st: VehicleState) -> Command:
         return self.driver(t_ns, st)
