@@ -10,7 +10,8 @@ AS state 4); the mission is the status's, else the MCAP metadata's ("fsd": missi
 The track's timing lines, centreline and stop zone come from the track the metadata names (a built-in one, or a
 cone CSV file that is still there). Without it they come from the true cones: a timing line at each group of big
 orange cones (across the lane, crossed in the direction the car drove through it), the centreline the planner's
-midline of the true cones from the car's first pose, and no stop zone ("geometry" says which).
+midline of the true cones from the car's first pose (an open one from the car's first position on), and no stop
+zone ("geometry" says which).
 
 "completed": the truth crossed the timing lines the mission's number of times (laps + 1: the start line, then each
 lap's line; acceleration: start and finish) and, at its last sample, stands (speed < STANDING_MPS: the
@@ -105,6 +106,8 @@ def _geometry(msgs: dict[str, list], track: Track | None, why: str) -> tuple[Sco
     first = msgs["truth"][0].pose
     centre = midline(cones, colour, first[:2], float(first[2])) if len(cones) else np.zeros((0, 2))
     closed = len(centre) > 2 and float(np.hypot(*(centre[-1] - centre[0]))) < 10.0
+    if not closed:  # from the car's first position on, as the planner's path starts at the car
+        centre = np.vstack([first[:2], centre])
     lines = _lines_from_cones(cones, colour, msgs["truth"]) if len(cones) else []
     return Score(cones, lines, centre, closed), f"the true cones ({why}; no stop zone)", None
 
@@ -188,20 +191,26 @@ def _map_to_truth(msgs: dict[str, list]):  # type: ignore[no-untyped-def]
     return lambda pts: _to_estimator_frame(pts, origin, ref)  # the estimator's enu to the truth's: the inverse
 
 
-def truth_driver(track: Track | None, why: str, mission: str, metadata: dict[str, str]) -> tuple[dict, dict]:
+def truth_driver(track: Track | None, why: str, mission: str, metadata: dict[str, str],
+                 recorded: tuple[dict, dict] | None = None) -> tuple[dict, dict]:
     """The truth driver's fast closed loop on the recording's track (its laps and seed; physics only): the same
-    figures, or {"reason"} when it cannot run."""
+    figures, or {"reason"} when it cannot run. `recorded`: the recording's own section when the truth driver drove
+    it to the end (the same run: taken as it is, "source" says so)."""
     from services.sim.closed_loop import run_closed_loop
 
     if track is None:
         return {"reason": why}, {}
+    if recorded is not None:
+        section, extra = recorded
+        return {**section, "track": track.name, "seed": int(metadata.get("seed") or 0),
+                "source": "the recording (driven by the truth driver)"}, extra
     try:
         res = run_closed_loop(track, mission or track.discipline, driver="truth", laps=_laps(metadata, track),
                               seed=int(metadata.get("seed") or 0))
     except ValueError as e:
         return {"reason": str(e)}, {}
     section = _summary(res)
-    section.update({"track": track.name, "seed": int(metadata.get("seed") or 0)})
+    section.update({"track": track.name, "seed": int(metadata.get("seed") or 0), "source": "fast closed loop"})
     return section, {"trace": res.trace}
 
 
@@ -216,7 +225,8 @@ def add_mission(report: dict, records: Iterable[Record], metadata: dict[str, str
         report["mission_error"] = error
         return
     report["mission"] = section
-    base, base_extra = truth_driver(track, why, section["mission"], metadata)
+    same = section["driver"] == "truth" and section["completed"]
+    base, base_extra = truth_driver(track, why, section["mission"], metadata, (section, extra) if same else None)
     report.setdefault("baselines", {})["truth_driver"] = base
     if plots_dir is not None:
         path = write_mission_plot(section, extra, base, base_extra, plots_dir)
@@ -305,7 +315,7 @@ def format_mission(report: dict) -> list[str]:
             ("emergency stops", "emergency_stops", str), ("lap times [s]", "lap_times_s", _laps_cell),
             ("cross-track RMSE [m]", "cross_track_rmse_m", lambda v: f"{v:.3f}"),
             ("peak lateral accel [m/s^2]", "peak_lat_accel_mps2", lambda v: f"{v:.2f}"))
-    head = f"{s['driver']} driver"
+    head = f"recorded ({s['driver']})"
     lines = [f"mission {s['mission']} ({s['laps']} laps, geometry: {s['geometry']})",
              f"{'':<28}{head:>18}{'truth driver':>18}"]
     for label, key, fmt in rows:

@@ -165,6 +165,10 @@ def test_cli_writes_the_json_report(raw, tmp_path, capsys) -> None:
     assert "lidar" not in rep and "slam" not in rep
     assert rep["pipeline"]["lidar"] == {"ran": False, "reason": "no input"}
     assert rep["pipeline"]["estimator"]["outputs"][keys.STATE.key()] > 500
+    # no metadata (a file McapSink wrote without): the mission scored on the true cones, no truth driver's run
+    assert rep["mission"]["driver"] == "truth" and not rep["mission"]["completed"]
+    assert rep["mission"]["geometry"].startswith("the true cones")
+    assert "names no track" in rep["baselines"]["truth_driver"]["reason"]
     captured = capsys.readouterr()
     assert "position RMSE" in captured.out and "fsd eval: estimator" in captured.err
 

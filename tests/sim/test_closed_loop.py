@@ -42,9 +42,11 @@ def test_the_car_side_decodes_the_frames_and_brakes_in_an_emergency():
     assert act.command().brake_torque == p.brake_torque_max and act.command().drive_torque == 0.0
 
 
+@pytest.mark.slow
 def test_fsd_sim_driver_stack_on_its_own_perception(tmp_path, capsys):
     """Acceleration on the services' own perception (gateway, ins, estimator, lidar, slam in-process): the car
-    finishes clean, and the recording holds the services' outputs beside the simulator's raw streams."""
+    finishes clean, and the recording holds the services' outputs beside the simulator's raw streams; `fsd eval`
+    scores the mission from the recording as the loop did, beside the truth driver's run (~45 s on 2 cores)."""
     import json
 
     from schemas import keys
@@ -64,6 +66,21 @@ def test_fsd_sim_driver_stack_on_its_own_perception(tmp_path, capsys):
     assert counts[keys.RAW_CAN.key(bus="vehicle")] > 0
     states = [r for r in read_records(out, topics=[keys.STATE.key()])]
     assert [r.seq for r in states] == list(range(len(states)))  # every output recorded, numbered
+
+    rep_path = tmp_path / "r.json"
+    assert main(["eval", str(out), "--json", str(rep_path), "--quiet", "--no-smoother", "--plots", str(tmp_path)]) == 0
+    text = capsys.readouterr().out
+    rep = json.loads(rep_path.read_text())
+    scored, truth = rep["mission"], rep["baselines"]["truth_driver"]
+    assert scored["driver"] == "stack" and scored["mission"] == "acceleration"
+    assert scored["geometry"] == "track acceleration"
+    assert scored["completed"] and scored["cones_hit"] == 0 and scored["emergency_stops"] == 0
+    for k in ("lap_times_s", "cross_track_rmse_m", "peak_lat_accel_mps2"):  # the loop's own figures, from the file
+        assert scored[k] == mission[k], k
+    assert truth["driver"] == "truth" and truth["completed"] and truth["cones_hit"] == 0
+    assert truth["source"] == "fast closed loop" and truth["lap_times_s"][0] < mission["lap_times_s"][0]
+    assert "truth_driver" not in text.split("mission acceleration")[0]  # not an estimator column
+    assert (tmp_path / "mission.png").stat().st_size > 20_000
 
 
 @pytest.mark.parametrize("argv, problem", [
