@@ -2,7 +2,8 @@
 truth.
 
 The recording is completed offline first (the drivers, estimator, lidar and SLAM cores it lacks run over it),
-then scored: estimator and baselines, LiDAR cones, SLAM map and pose (services.pipeline.report).
+then scored: estimator and baselines, LiDAR cones, SLAM map and pose (services.pipeline.report), and the mission
+beside the truth driver's run of the same track (services.pipeline.mission; the track from the MCAP metadata).
 
 --rerun: the recording scored as recorded (live: what the services published) beside the same recording
 re-processed offline from its raw keys only, live vs offline per figure, and the services that failed
@@ -51,8 +52,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="score the recording as recorded (live) beside the same recording re-processed from its raw "
                         "keys (fsd/raw/** + truth): live vs offline per figure, the services that failed (exit 1)")
     p.add_argument("--json", help="write the report as JSON here")
-    p.add_argument("--plots", help="write trajectory.png and errors.png into this folder (--rerun: of the live "
-                                   "estimate)")
+    p.add_argument("--plots", help="write trajectory.png, errors.png and mission.png into this folder (--rerun: "
+                                   "of the live estimate)")
     p.add_argument("--config", help="car config TOML (the cores run offline and the geometry)")
     p.add_argument("--settle", type=float, default=2.0, help="seconds after initialisation not scored")
     p.add_argument("--no-smoother", action="store_true", help="skip the RTS smoother baseline (faster)")

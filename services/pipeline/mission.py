@@ -266,7 +266,7 @@ def write_mission_plot(section: dict, extra: dict, base: dict, base_extra: dict,
         ax.plot(pxy[:, 0], pxy[:, 1], color="tab:green", lw=3.0, alpha=0.35, solid_capstyle="round",
                 label="planned (1 a second)" if i == 0 else None)
     if tb is not None:
-        ax.plot(tb["x"], tb["y"], color="grey", lw=1.2, ls="--", label="truth driver (fast closed loop)")
+        ax.plot(tb["x"], tb["y"], color="tab:red", lw=1.0, ls="--", zorder=4, label="truth driver")
     ax.plot(tr["x"], tr["y"], color="black", lw=1.4, label=driver)
     span = np.ptp(np.column_stack([tr["x"], tr["y"]]), axis=0)
     if min(span) > 0.25 * max(span):  # a straight (acceleration) stays readable unequal
@@ -280,7 +280,7 @@ def write_mission_plot(section: dict, extra: dict, base: dict, base_extra: dict,
     d = _distance(tr)
     av.plot(d, tr["vx"], color="black", lw=1.2, label=driver)
     if tb is not None:
-        av.plot(_distance(tb), tb["vx"], color="grey", lw=1.2, ls="--", label="truth driver")
+        av.plot(_distance(tb), tb["vx"], color="tab:red", lw=1.0, ls="--", label="truth driver")
     if extra["paths"]:
         t = np.array([p[0] for p in extra["paths"]], float)
         av.plot(np.interp(t, tr["t_ns"].astype(float), d), [p[2][0] for p in extra["paths"]], "o",
