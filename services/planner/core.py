@@ -157,7 +157,7 @@ class PlannerCore(ServiceCore):
         sp.advance(car)
         path = sp.ahead(self.settings.horizon_m)
         if len(path) < 2:
-            path = np.vstack([car, car + (math.cos(pose[2]), math.sin(pose[2]))])
+            path = np.vstack([car, car + np.array([math.cos(pose[2]), math.sin(pose[2])])])
         return path, speed_profile(path, False, self.settings.limits, v_start=max(vx, 0.0))
 
 
