@@ -18,6 +18,7 @@ BENCHES = {
     "recovery": "services.bench.recovery",
     "laptop": "services.bench.laptop",
     "stack": "services.bench.stack",
+    "drive": "services.bench.drive",
 }
 
 

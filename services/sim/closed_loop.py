@@ -212,10 +212,12 @@ class DvActuators:
 
 def run_closed_loop(track: Track, mission: str, driver: str = "stack", laps: int | None = None,
                     t_max_s: float = 900.0, loop: LoopParams | None = None, limits: SpeedLimits | None = None,
-                    perception: str = "ideal", config: CarConfig | None = None, seed: int = 0) -> LoopResult:
+                    perception: str = "ideal", config: CarConfig | None = None, seed: int = 0,
+                    cores: tuple[PlannerCore, ControlCore] | None = None) -> LoopResult:
     """One run. `driver`: "stack" (the product's planner and control) or "truth" (the simulator's reference
     driver on its line); `perception` (stack only): "ideal" (the truth as state and map, physics alone: fast) or
-    "stack" (the simulator's sensors through gateway, ins, estimator, lidar, slam in-process)."""
+    "stack" (the simulator's sensors through gateway, ins, estimator, lidar, slam in-process). `cores`: the
+    planner and control to drive with, ideal perception (default: `driving_cores`; `fsd bench drive` times them)."""
     if mission not in DRIVEN:
         raise ValueError(f"mission {mission!r}: the closed loop drives {', '.join(DRIVEN)} so far")
     if driver not in ("stack", "truth"):
@@ -236,7 +238,7 @@ def run_closed_loop(track: Track, mission: str, driver: str = "stack", laps: int
     score = Score.of(track)
     commander = None
     if driver == "stack":
-        planner, control = driving_cores(mission, laps, limits, loop)
+        planner, control = cores or driving_cores(mission, laps, limits, loop)
         stack = InProcessStack(config, ("gateway",), (("planner", planner), ("control", control)))
         commander = LoopDriver(stack, control, DvActuators(params), SIM_EPOCH_NS, TruthFeed(track, loop))
     sc = Scenario(track, laps, params, commander=commander)
