@@ -26,11 +26,16 @@ class ServiceCore:
 
     ``counts`` holds the core's own named counters (rejections by reason, ...); they appear in the service's
     health message. ``details()`` may add service-specific figures (floats).
+
+    Time-driven work (the control's 10 ms cycle): a core that sets ``tick_period_ns`` > 0 has ``tick(now_ns)``
+    called by its node every that many ns of the node's clock (simulated time with [runtime] clock = "sim"),
+    in the same thread as its handlers; the outputs are published like a handler's.
     """
 
     name: ClassVar[str] = "core"
 
     def __init__(self) -> None:
+        self.tick_period_ns = 0
         self._handlers: list[tuple[Stream | None, str, Handler]] = []
         self.counts = Counts()
         self.last_error = ""
@@ -79,6 +84,10 @@ class ServiceCore:
         self.counts["rejected"] += 1
         if detail:
             self.last_error = f"{reason}: {detail}"
+
+    def tick(self, now_ns: int) -> Sequence[Output]:
+        """Periodic work at now_ns (the global time base), when tick_period_ns > 0."""
+        return ()
 
     def details(self) -> dict[str, float]:
         return {}

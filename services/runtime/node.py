@@ -13,6 +13,11 @@ rates: per wall second, or with the simulated-time clock per simulated second (`
 details, with the measured simulation rate; the counts are per wall second scaled by the simulated time that
 passed in the same window), so that a simulator running at half real time does not show half the rates.
 Latencies are wall time (the CPU's processing time).
+
+Periodic work (`ServiceCore.tick_period_ns` > 0, the control's 10 ms cycle): a timer thread waits for each
+period of the node's clock (simulated time too: it polls the clock, never sleeping past the next tick) and
+queues a tick, which the worker runs between handles like an input. A timer that falls more than a period
+behind skips the missed ticks (counted ``ticks_skipped``) rather than bursting: a cycle is about now.
 """
 
 from __future__ import annotations
@@ -42,6 +47,7 @@ log = logging.getLogger("fsd.node")
 Emit = Callable[[str, Message], None]
 Source = Callable[[Emit, threading.Event], None]
 _STOP = object()
+TICK_KEY = "<tick>"  # the queue's key of a periodic tick (payload: its time, ns)
 RX_FIFO = 1 << 16  # samples per subscriber that zenoh holds while Python is busy
 
 
@@ -150,6 +156,9 @@ class Node:
             if item is _STOP:
                 return
             key, payload, t_recv = item
+            if key is TICK_KEY:
+                self._run_tick(payload, t_recv)
+                continue
             self._in.tick(key)
             if isinstance(payload, Message):
                 msg = payload
@@ -175,6 +184,42 @@ class Node:
                 self.publish(okey, omsg)
             if outputs:
                 self._lat.add((time.monotonic_ns() - t_recv) / 1e9)
+
+    def _run_tick(self, now_ns: int, t_queued: int) -> None:
+        with self._core_lock:
+            try:
+                outputs = self.core.tick(now_ns)
+            except Exception as e:  # like a handler's exception: counted, the service runs on
+                self.core.counts["tick_errors"] += 1
+                self.core.last_error = f"tick: {type(e).__name__}: {e}"
+                if self.core.counts["tick_errors"] == 1:
+                    log.exception("%s: tick failed", self.name)
+                outputs = ()
+        self.core.counts["ticks"] += 1
+        for okey, omsg in outputs:
+            self._write_sinks(okey, omsg)
+            self.publish(okey, omsg)
+        if outputs:
+            self._lat.add((time.monotonic_ns() - t_queued) / 1e9)
+
+    def _timer(self, period_ns: int, stop: threading.Event) -> None:
+        """Queue a tick every period_ns of the node's clock (module doc); none before the clock has a time."""
+        clock, next_ns = self.clock, 0
+        while not stop.is_set():
+            now = clock.now_ns()
+            if now <= 0:
+                stop.wait(0.001)
+                continue
+            if next_ns == 0:
+                next_ns = now
+            if now < next_ns:  # wall time until then is at most that (simulated time may run slower)
+                stop.wait(min(max((next_ns - now) / 1e9, 0.001), period_ns / 1e9))
+                continue
+            self._q.put((TICK_KEY, now, time.monotonic_ns()))
+            late = (now - next_ns) // period_ns
+            if late:
+                self.core.counts["ticks_skipped"] += int(late)
+            next_ns += (late + 1) * period_ns
 
     def _write_sinks(self, key: str, msg: Message) -> None:
         for sink in self.sinks:
@@ -236,6 +281,10 @@ class Node:
         self._threads.append(
             HealthPublisher(self.session, self.name, self.health, self.stop_event, self.health_period_s)
         )
+        if self.core.tick_period_ns > 0:
+            self._threads.append(threading.Thread(target=self._fatal(self._timer),
+                                                  args=(int(self.core.tick_period_ns), self.stop_event),
+                                                  name=f"{self.name}-timer", daemon=True))
         for i, src in enumerate(self.sources):
             self._threads.append(
                 threading.Thread(target=self._fatal(src), args=(self._emit_source, self.stop_event), name=f"src{i}",
