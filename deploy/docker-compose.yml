@@ -90,6 +90,22 @@ services:
       <<: *fsd-health
       test: ["CMD", "python", "-m", "services.runtime.healthcheck", "slam"]
 
+  planner:                   # the path and speed profile from the SLAM map (fsd/planner/path)
+    <<: *fsd
+    command: ["service", "planner"]
+    env_file: ${FSD_SECRETS_DIR:-./secrets}/planner.env
+    healthcheck:
+      <<: *fsd-health
+      test: ["CMD", "python", "-m", "services.runtime.healthcheck", "planner"]
+
+  control:                   # DV_* commands every 10 ms to the gateway (sent only if its allow-list names them)
+    <<: *fsd
+    command: ["service", "control"]
+    env_file: ${FSD_SECRETS_DIR:-./secrets}/control.env
+    healthcheck:
+      <<: *fsd-health
+      test: ["CMD", "python", "-m", "services.runtime.healthcheck", "control"]
+
   recorder:                  # every key into /data/run-<UTC time>.mcap; a restart starts a new file
     <<: *fsd
     entrypoint: ["sh", "-c", "exec fsd record -o /data/run-$${FSD_SOURCE}-$$(date -u +%Y%m%dT%H%M%SZ).mcap"]

@@ -16,7 +16,7 @@ if [[ $# -lt 1 ]]; then
 fi
 dir=$1
 shift
-users=(gateway ins lidar estimator slam sim recorder laptop "$@")
+users=(gateway ins lidar estimator slam planner control sim recorder laptop "$@")
 mkdir -p "$dir"
 umask 077
 

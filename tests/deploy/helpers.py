@@ -18,7 +18,7 @@ from tests.conftest import PY, ROOT, free_port, port_open, spawn, stop, wait_for
 DEPLOY = ROOT / "deploy"
 ROUTER_CONFIG = DEPLOY / "zenoh" / "router.json5"
 # Users the car's dictionary holds (deploy/zenoh/make_credentials.sh): one per service, and the laptop.
-USERS = ("gateway", "ins", "lidar", "estimator", "slam", "sim", "recorder", "laptop")
+USERS = ("gateway", "ins", "lidar", "estimator", "slam", "planner", "control", "sim", "recorder", "laptop")
 
 
 def router_config(**overrides: object) -> dict:

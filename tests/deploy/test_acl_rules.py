@@ -82,10 +82,10 @@ PUBLISHERS: dict[str, set[str]] = {
     keys.TRUTH_CONES.template: {"sim"},
     keys.TRUTH_ORIGIN.template: {"sim"},
     keys.CLOCK.template: {"sim"},
-    keys.CAN_COMMAND.template: set(),  # no commanding service yet; never the laptop
+    keys.CAN_COMMAND.template: {"control"},  # the only commanding service; never the laptop
     keys.CAN_TX.template: {"gateway"},
-    keys.PLANNED_PATH.template: set(),  # planner and control run in-process (fsd sim --driver stack) so far
-    keys.AS_STATUS.template: set(),
+    keys.PLANNED_PATH.template: {"planner"},
+    keys.AS_STATUS.template: {"control"},
 }
 
 

@@ -23,7 +23,7 @@ from tests.deploy.helpers import DEPLOY, USERS, router_config
 COMPOSE_FILE = DEPLOY / "docker-compose.yml"
 SOURCES = ("car", "sim")
 # The services the car runs, each an `fsd service NAME` container with its own Zenoh user of the same name.
-DEPLOYED = ("gateway", "ins", "lidar", "estimator", "slam", "sim")
+DEPLOYED = ("gateway", "ins", "lidar", "estimator", "slam", "planner", "control", "sim")
 NOT_DEPLOYED = {"heartbeat"}  # the foundation's demo service
 OTHERS = ("router", "recorder")
 HOST_NETWORK = ("gateway", "ins", "lidar")
