@@ -22,6 +22,8 @@ BUILDERS: dict[str, str] = {
     "lidar": "services.lidar.service:build",
     "estimator": "services.estimator.service:build",
     "slam": "services.slam.service:build",
+    "planner": "services.planner.service:build",
+    "control": "services.control.service:build",
 }
 
 # Services `fsd up` starts when none are named, in start order.

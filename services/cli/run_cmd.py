@@ -3,6 +3,12 @@
 Writes runs/<timestamp>/run.mcap (plus logs/, status.json, summary.json, report.json), shows progress (lap,
 time, message rates) and ends with a summary and the report: what the services published live against the same
 recording re-processed offline from its raw keys, per figure, and the services that failed (exit 1).
+
+`--mission M`: the live closed loop (issue #16). The planner and control run too, the simulator is the car
+driven by the DV_* frames the gateway writes to its vehicle bus ([sim] driver = "stack"; the gateway's command
+allow-list opened by closed_loop.driving_config), the track defaults to the mission's, and the summary says
+whether the mission completed (the simulator's done flag: at rest in the stop zone after the laps). Without it
+the truth driver drives, as before.
 The run's ports and device paths are chosen per run and handed to the children through
 $FSD_CONFIG_OVERRIDES, so two runs never collide.
 """
@@ -18,6 +24,7 @@ from pathlib import Path
 
 from services import registry
 from services.common.errors import InputError
+from services.control.as_state import MISSIONS
 from services.recorder import mcap_io
 from services.runtime import carconfig
 from services.runtime.loopback import free_port
@@ -27,6 +34,7 @@ PY = sys.executable
 # Services started by `fsd run` besides the simulator, in pipeline order (those that exist): the supervisor stops
 # them in this order, so what each flushes on its way out reaches the next one and the recording.
 PIPELINE = ("gateway", "ins", "estimator", "lidar", "slam")
+DRIVING = ("planner", "control")  # with --mission
 RECORDER_CONNECT_S = 60.0
 LINGER_S = 1.5  # after the car stops: let the last messages flow through the pipeline into the recording
 LAG_WARN_MS = 500.0  # --clock wall: warn whenever the simulator is this far behind real time
@@ -87,10 +95,15 @@ def _check_inputs(args: argparse.Namespace) -> dict:
     """Bad input fails `fsd run` here, in one line, before anything starts: the car config, the track, the
     faults, the speed. (What only a service can check, e.g. its device, stops the run once it exits 2.)
     Returns the user's --set overrides."""
+    from services.sim.closed_loop import DRIVEN
     from services.sim.faults import FaultPlan
 
     user = carconfig.parse_set(args.set)
     carconfig.load(args.config, user)
+    if args.mission and args.mission not in DRIVEN:
+        raise InputError(f"--mission {args.mission}: not driven by the stack yet ({', '.join(DRIVEN)})")
+    if args.mission and args.no_lidar:
+        raise InputError("--mission needs the LiDAR: the planner drives on the SLAM map")
     load_track(args.track, args.laps)
     FaultPlan.parse(args.fault, args.seed)
     if not args.speed > 0:
@@ -98,9 +111,34 @@ def _check_inputs(args: argparse.Namespace) -> dict:
     return user
 
 
+def _mission_overrides(args: argparse.Namespace, user: dict) -> dict:
+    """--mission: the stack drives (module doc); the planner's laps are the track's."""
+    from services.sim.closed_loop import driving_config
+
+    if not args.mission:
+        # the simulator, every service and the recorder share this machine's cores: when it cannot keep real
+        # time the CAN and VN-300 paths fall behind by different amounts (100+ ms apart on 2 cores); the
+        # estimator holds its output that long so each state includes all measurements up to its stamp
+        return {"sim.driver": "truth", "services.estimator.output_delay_s": 0.3}
+    # a car driving on the state needs it now: the estimator's output delay stays the car config's (0), and
+    # late measurements are still applied at their time within its history
+    config = driving_config(carconfig.load(args.config, user))
+    return {"sim.driver": "stack", "services.planner.mission": args.mission,
+            "services.planner.laps": load_track(args.track, args.laps).laps, "services.control.mission": args.mission,
+            "services.gateway.command_allow_list": config.get("services.gateway.command_allow_list", (list, dict))}
+
+
+def _sim_result(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from services.runtime.supervisor import INPUT_ERROR_EXIT, Supervisor
 
+    args.track = args.track or args.mission or "autocross"
     user = _check_inputs(args)
     run_dir = Path(args.out_dir) / time.strftime("%Y%m%d-%H%M%S")
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -128,21 +166,22 @@ def cmd_run(args: argparse.Namespace) -> int:
         # CAN: in simulated time the simulated DCU's receive clock stamps the frames (its clock model, the
         # equivalent for CAN); with the wall clock the gateway's receivers stamp them on receipt, as on the car
         "sim.can_stamps": "simulated" if args.clock == "sim" else "receive",
-        # the simulator, every service and the recorder share this machine's cores: when it cannot keep real
-        # time the CAN and VN-300 paths fall behind by different amounts (100+ ms apart on 2 cores); the
-        # estimator holds its output that long so each state includes all measurements up to its stamp
-        "services.estimator.output_delay_s": 0.3,
+        # the driver (and the estimator's output delay: _mission_overrides)
+        **_mission_overrides(args, user),
+        "sim.result_file": str((run_dir / "sim_result.json").resolve()),
         # a restarted gateway continues from its last clock fit instead of waiting for new PPS pulses
         "services.gateway.clock_state_file": str((run_dir / "gateway_clock.json").resolve()),
     }
-    services = [s for s in PIPELINE if s in registry.BUILDERS]
-    print(f"fsd run: {args.track}, router {endpoint}, services sim + {', '.join(services)}, recording to {mcap_path}",
-          flush=True)
+    services = [s for s in PIPELINE + (DRIVING if args.mission else ()) if s in registry.BUILDERS]
+    driver = f"mission {args.mission}, driven by the stack" if args.mission else "truth driver"
+    print(f"fsd run: {args.track} ({driver}), router {endpoint}, services sim + {', '.join(services)}, "
+          f"recording to {mcap_path}", flush=True)
     print(f"fsd run: {CLOCK_LINES[args.clock]}", flush=True)
     # the recorder starts with the router, which may not listen yet: it waits up to a minute, not a verb's 3 s
     recorder = ("recorder", [PY, "-m", "services.cli.main", "record", "-o", str(mcap_path), "--connect", endpoint,
                              "--connect-timeout", str(RECORDER_CONNECT_S),
-                             "--clock", args.clock, "--clock-file", overrides["runtime.clock_file"]])
+                             "--clock", args.clock, "--clock-file", overrides["runtime.clock_file"],
+                             *_meta_args(args)])
     sim = ("sim", [PY, "-m", "services.cli.main", "service", "sim"])
     sup = Supervisor(services, endpoint=endpoint, config_path=args.config, log_dir=run_dir / "logs",
                      status_file=run_dir / "status.json", extra=[recorder], oneshot=[sim],
@@ -156,11 +195,16 @@ def cmd_run(args: argparse.Namespace) -> int:
     wall = time.monotonic() - t0
     stats = mcap_io.summary(mcap_path) if mcap_path.exists() else {}
     sim_child = next(c for c in sup.children if c.name == "sim")
+    result = _sim_result(run_dir / "sim_result.json")
     summary = {
         "run_dir": str(run_dir),
         "recording": str(mcap_path),
         "track": args.track,
+        "mission": args.mission or "",
+        "driver": "stack" if args.mission else "truth",
         "finished": sim_child.finished,
+        "completed": bool(result.get("done")),  # the simulator's done flag: at rest in the stop zone, laps done
+        "sim": result,
         "wall_s": round(wall, 1),
         "keys": {k: {"count": v["count"], "rate_hz": round(v["rate_hz"], 2), "seq_gaps": v["seq_gaps"]}
                  for k, v in sorted(stats.items())},
@@ -173,6 +217,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         summary["failure"] = sup.failure
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps(summary, indent=2))
+    if args.mission:
+        print(f"fsd run: mission {args.mission} {'COMPLETED' if summary['completed'] else 'NOT completed'} "
+              f"({result.get('ended', 'no result')}; {result.get('sim_s', 0.0):.1f} s simulated, "
+              f"{result.get('dv.frames', 0)} DV frames received, AS state {result.get('dv.as_state', '-')}, "
+              f"{result.get('dv.timeouts', 0)} command timeouts)", flush=True)
     if sup.failure is not None:  # a child's bad input, or the simulator died: no report of a broken run
         why = f"run stopped: {sup.failure} (logs in {run_dir / 'logs'})"
         if sup.failure_exit == INPUT_ERROR_EXIT:
@@ -182,7 +231,16 @@ def cmd_run(args: argparse.Namespace) -> int:
     report, failed = _report(mcap_path, run_dir, args.config, overrides)
     if report is not None:
         print(report)
-    return 0 if (sim_child.finished or args.duration) and not failed else 1
+    completed = summary["completed"] or not args.mission
+    return 0 if (sim_child.finished or args.duration) and completed and not failed else 1
+
+
+def _meta_args(args: argparse.Namespace) -> list[str]:
+    """The recording's metadata (as `fsd sim` writes it, plus the mission and the driver)."""
+    meta = {"track": args.track, "laps": load_track(args.track, args.laps).laps, "seed": args.seed,
+            "lidar": not args.no_lidar, "faults": ";".join(args.fault), "mission": args.mission or "",
+            "driver": "stack" if args.mission else "truth"}
+    return [a for k, v in meta.items() for a in ("--meta", f"{k}={v}")]
 
 
 def _report(mcap_path: Path, run_dir: Path, config_path: str | None, overrides: dict) -> tuple[str | None, bool]:
@@ -206,7 +264,11 @@ def _report(mcap_path: Path, run_dir: Path, config_path: str | None, overrides: 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run")
-    add_scenario_args(p, default_track="autocross")
+    add_scenario_args(p, default_track="the mission's, else autocross")
+    p.set_defaults(track=None)  # --mission M: the mission's track, else autocross
+    p.add_argument("--mission", choices=MISSIONS,
+                   help="the live closed loop: the planner and control drive the simulated car through the CAN "
+                        "command path, on the track of the mission unless --track (default: the truth driver)")
     p.add_argument("--speed", type=float, default=1.0, help="real-time factor of the simulator")
     p.add_argument("--clock", choices=("sim", "wall"), default="sim",
                    help="receive stamps from the simulator's time (sim, default: honest however far it lags) or "

@@ -11,6 +11,7 @@ import threading
 import time
 
 from schemas import SchemaError, decode, keys, to_plain
+from services.common.errors import InputError
 from services.recorder import mcap_io
 from services.recorder.live import FLUSH_INTERVAL_S
 from services.runtime import clock as runtime_clock
@@ -30,6 +31,17 @@ def open_session(args: argparse.Namespace, stop: threading.Event):
     return zsession.open_client(args.connect, timeout_s=args.connect_timeout, stop=stop)
 
 
+def _metadata(pairs: list[str]) -> dict[str, str] | None:
+    """--meta KEY=VALUE pairs -> the recording's "fsd" metadata record."""
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise InputError(f"--meta {pair!r}: expected KEY=VALUE")
+        out[key] = value
+    return out or None
+
+
 def cmd_record(args: argparse.Namespace) -> int:
     from services.recorder.live import LiveRecorder
 
@@ -39,7 +51,8 @@ def cmd_record(args: argparse.Namespace) -> int:
     clock = runtime_clock.make(args.clock, args.clock_file)
     clock.attach(session)
     rec = LiveRecorder(session, args.output, args.keyexpr or [keys.EVERYTHING], compression=args.compression,
-                       clock=clock, fsync=not args.no_fsync, flush_interval_s=args.flush_interval)
+                       clock=clock, fsync=not args.no_fsync, flush_interval_s=args.flush_interval,
+                       metadata=_metadata(args.meta))
     rec.start()
     try:  # whatever ends the loop, the file is closed and the receiver threads end before the interpreter
         print(f"recording {', '.join(rec.keyexprs)} -> {args.output} (Ctrl-C to stop)", file=sys.stderr,
@@ -205,6 +218,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="receive times (log_time) from the host clock or the simulator's fsd/clock")
     p.add_argument("--clock-file", help="with --clock sim: the simulator's same-machine clock file ([runtime] "
                                         "clock_file)")
+    p.add_argument("--meta", action="append", default=[], metavar="KEY=VALUE",
+                   help="a field of the recording's \"fsd\" metadata (repeatable; `fsd run`: track, laps, seed, "
+                        "mission, driver)")
     add_connect(p)
     p.set_defaults(func=cmd_record)
 

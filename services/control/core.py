@@ -19,7 +19,7 @@ from schemas import Header, Message, keys
 from schemas import messages as m
 from services.common.localise import MapLocaliser
 from services.control.actuation import CarModel, dv_requests, emergency_requests
-from services.control.as_state import AsState, AutonomousSystem
+from services.control.as_state import MISSIONS, AsState, AutonomousSystem, WatchdogParams
 from services.control.pursuit import FollowerParams, PathFollower
 from services.runtime.core import Output, ServiceCore
 
@@ -28,11 +28,24 @@ STANDSTILL = 0.05  # [m/s]
 
 @dataclass(frozen=True, slots=True)
 class ControlSettings:
+    """[services.control]: the mission, the command bus, the cycle, the product's model of the car, the path
+    follower's and the watchdog's parameters (sub-tables car, follower, watchdog)."""
+
     mission: str = "autocross"
     bus: str = "vehicle"
     period_s: float = 0.01
     car: CarModel = field(default_factory=CarModel)
     follower: FollowerParams = field(default_factory=FollowerParams)
+    watchdog: WatchdogParams = field(default_factory=WatchdogParams)
+    # arm (OFF -> READY) only once the state has been fresh (within the watchdog's state_timeout_s) for this
+    # long: a live stack's start-up (imports, first sweeps) delays states by more than the timeout at first
+    arm_after_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.mission not in MISSIONS:
+            raise ValueError(f"mission: {self.mission!r} is none of {', '.join(MISSIONS)}")
+        if not self.period_s > 0 or self.arm_after_s < 0:
+            raise ValueError("period_s must be > 0 and arm_after_s >= 0")
 
 
 class ControlCore(ServiceCore):
@@ -43,11 +56,14 @@ class ControlCore(ServiceCore):
         self.settings = settings or ControlSettings()
         self.localiser = MapLocaliser()
         self.follower = PathFollower(self.settings.follower)
-        self.system = AutonomousSystem()
+        self.system = AutonomousSystem(self.settings.watchdog)
+        self.tick_period_ns = round(self.settings.period_s * 1e9)  # the node calls tick() at this period
         self.finishing = False
         self.vx = 0.0
         self.emergencies = 0
         self._reported: tuple[int, str] | None = None
+        self._state_stamp: int | None = None
+        self._fresh_since: int | None = None  # the state fresh at every tick since
         self.on(keys.STATE, self._on_state)
         self.on(keys.SLAM_POSE, self._on_pose)
         self.on(keys.PLANNED_PATH, self._on_path)
@@ -56,6 +72,7 @@ class ControlCore(ServiceCore):
         s = cast(m.VehicleState, msg)
         self.localiser.add_state(s.header.stamp, s.x)
         self.vx = float(s.x[3])
+        self._state_stamp = s.header.stamp
         self.system.on_state(s.header.stamp, valid=True)
         return ()
 
@@ -75,7 +92,7 @@ class ControlCore(ServiceCore):
         """One control cycle at now_ns (the global time base): the commands and, on a change, the status."""
         sysm = self.system
         pose = self.localiser.pose_at(now_ns)
-        if pose is not None and sysm.state is AsState.OFF:
+        if pose is not None and sysm.state is AsState.OFF and self._settled(now_ns):
             sysm.arm(self.settings.mission, now_ns)
         sysm.go(now_ns)
         was = sysm.state
@@ -96,6 +113,15 @@ class ControlCore(ServiceCore):
             out.append((keys.AS_STATUS.key(), m.AutonomousStatus(header=Header(now_ns, 0, ""), state=status[0],
                                                                    mission=sysm.mission, reason=sysm.reason)))
         return out
+
+    def _settled(self, now_ns: int) -> bool:
+        """The state has been fresh at every tick for arm_after_s."""
+        st = self._state_stamp
+        if st is None or now_ns - st > self.settings.watchdog.state_timeout_s * 1e9:
+            self._fresh_since = None
+            return False
+        self._fresh_since = now_ns if self._fresh_since is None else self._fresh_since
+        return now_ns - self._fresh_since >= self.settings.arm_after_s * 1e9
 
     def _requests(self, pose) -> dict[str, dict[str, float]]:  # type: ignore[no-untyped-def]
         car, sysm = self.settings.car, self.system

@@ -10,28 +10,37 @@
   service opens as a serial port.
 - Ouster packets -> UDP on 127.0.0.1 ([interfaces.ouster] ports).
 - Truth -> Zenoh (fsd/truth/...), through the node shell.
+- With a stack driver ([sim] driver = "stack", `fsd run --mission M`) the car also listens: `BusCommander`
+  reads the DV_* frames the gateway writes to the vehicle bus (the same fsdloop transport) and its actuator
+  ECUs (`closed_loop.DvActuators`) give the vehicle model its demand, as in the fast closed loop.
 
 The run's global time is GPS time now: `epoch = GPS(now)`, so device times are the real clock's.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 from schemas import Header, Message, keys
 from schemas.messages import Clock
 from services.common.errors import InputError
 from services.common.timebase import NS_PER_S, unix_to_gps_ns
+from services.control.as_state import AsState
 from services.runtime.clock import ClockFile
 from services.sim.engine import SimEngine
+from services.sim.vehicle import Command, VehicleParams, VehicleState
 
 log = logging.getLogger("fsd.sim")
 CAN_STAMPS = ("receive", "simulated")
+DRIVERS = ("truth", "stack")
+DV_BUS = "vehicle"  # the [interfaces.can] bus of the DV_* frames (deploy/dbc/vehicle.dbc)
 CLOCK_PERIOD_NS = 5_000_000  # fsd/clock every 5 ms of simulated time (the lidar IMU's 10 ms on every second tick)
 
 
@@ -109,6 +118,69 @@ class LiveTransports:
         self.hub.stop()
 
 
+class BusCommander:
+    """The simulated car's actuator ECUs on its live CAN bus: the scenario's commander.
+
+    `read(bus, stop)` (a thread) hands every frame received to `DvActuators` (undecodable or foreign frames
+    are counted there, the last good demand stays); each engine step asks `__call__` for the demand. The brakes
+    are held until the first command and whenever none came for `timeout_s` of simulated time (the car's own
+    command timeout; counted), and the EBS (full brakes) follows DV_AS_State = EMERGENCY. `over`: the AS
+    reported FINISHED or EMERGENCY and the car has been at rest for `rest_s`: the run is over whether or not
+    the car reached the stop zone (the simulator's `done`)."""
+
+    def __init__(self, params: VehicleParams, timeout_s: float = 0.5, rest_s: float = 1.0) -> None:
+        from services.sim.closed_loop import DvActuators
+
+        self.actuators = DvActuators(params)
+        self.timeout_ns, self.rest_ns = round(timeout_s * NS_PER_S), round(rest_s * NS_PER_S)
+        self._lock = threading.Lock()
+        self._seen = 0
+        self._last_ns: int | None = None  # simulated time the newest command arrived by
+        self._rest_since: int | None = None
+        self._timed_out = False
+        self.timeouts = 0
+        self.over = False
+
+    def on_frame(self, ident: int, data: bytes) -> None:
+        with self._lock:
+            self.actuators.on_frame(ident, data)
+
+    def read(self, bus, stop: threading.Event) -> None:
+        import can
+
+        while not stop.is_set():
+            try:
+                msg = bus.recv(0.1)
+            except (can.CanError, OSError, ValueError):  # the bus shut down (end of run)
+                return
+            if msg is not None and not (msg.is_error_frame or msg.is_remote_frame):
+                self.on_frame(msg.arbitration_id, bytes(msg.data))
+
+    def __call__(self, t_ns: int, st: VehicleState) -> Command:
+        a = self.actuators
+        with self._lock:
+            frames, state, command = a.frames, a.as_state, a.command()
+        if frames != self._seen:
+            self._seen, self._last_ns, self._timed_out = frames, t_ns, False
+        if self._last_ns is None or t_ns - self._last_ns > self.timeout_ns:
+            if self._last_ns is not None and not self._timed_out:
+                self._timed_out = True
+                self.timeouts += 1
+            command = Command(0.0, 0.0, a.p.brake_torque_max)
+        at_rest = abs(st.vx) < 0.05 and abs(st.vy) < 0.05
+        if at_rest and state in (AsState.FINISHED, AsState.EMERGENCY):
+            self._rest_since = t_ns if self._rest_since is None else self._rest_since
+            self.over = self.over or t_ns - self._rest_since >= self.rest_ns
+        else:
+            self._rest_since = None
+        return command
+
+    def progress(self) -> dict[str, float]:
+        a = self.actuators
+        return {"dv.frames": float(a.frames), "dv.bad": float(a.bad), "dv.as_state": float(a.as_state),
+                "dv.timeouts": float(self.timeouts)}
+
+
 class LiveSim:
     """A node-shell Source: runs the engine in real time until the car is done, then sets `stop`.
 
@@ -124,13 +196,17 @@ class LiveSim:
 
     def __init__(self, make_engine: Callable[[int], SimEngine], config, speed: float = 1.0,
                  can_stamps: str = "receive", clock: str = "wall", clock_period_ns: int = CLOCK_PERIOD_NS,
-                 clock_file: str = "") -> None:
+                 clock_file: str = "", commander: BusCommander | None = None, result_file: str = "") -> None:
+        """`commander`: the car driven by the DV_* frames of its bus (else the truth driver); `result_file`:
+        where the run's outcome goes as JSON at the end (`fsd run` reads it: done, sim time, laps, ...)."""
         if clock not in ("wall", "sim"):
             raise InputError(f"runtime.clock must be wall or sim, got {clock!r}")
         if not speed > 0 or clock_period_ns <= 0:
             raise InputError(f"sim.speed ({speed:g}) and the clock period ({clock_period_ns} ns) must be positive")
         self.make_engine, self.config, self.speed, self.can_stamps = make_engine, config, speed, can_stamps
         self.clock, self.clock_period_ns, self.clock_file = clock, int(clock_period_ns), clock_file
+        self.commander, self.result_file = commander, result_file
+        self.ended = ""
         self.engine: SimEngine | None = None
         self.transports: LiveTransports | None = None
         self.lag_ns = 0
@@ -161,6 +237,10 @@ class LiveSim:
         # a sweep's packets leave together (1 us apart): one send loop for each such burst
         burst: list[bytes] = []
         lidar = transports.lidar
+        cmd = self.commander
+        if cmd is not None:
+            threading.Thread(target=cmd.read, args=(transports.buses[DV_BUS], stop), name="dv-commands",
+                             daemon=True).start()
 
         def flush() -> None:
             lidar.send_lidar(burst)
@@ -170,6 +250,10 @@ class LiveSim:
         try:
             for e in engine.emissions():
                 if stop.is_set():
+                    self.ended = "stopped"
+                    break
+                if cmd is not None and cmd.over:
+                    self.ended = "at rest, AS finished or emergency"
                     break
                 t = e.t_ns
                 now = time.monotonic_ns()
@@ -205,12 +289,26 @@ class LiveSim:
                     write(channel, e.payload)
             if burst:
                 flush()
-            log.info("simulation finished: %s", self.transports.counts)
+            self.ended = self.ended or ("done" if engine.scenario.done else "time limit")
+            log.info("simulation finished (%s): %s", self.ended, self.transports.counts)
         finally:
             self.transports.close()
+            self._write_result()
             if fast_path is not None:
                 fast_path.close()
             stop.set()  # the run is over: the service exits 0, and `fsd run` ends
+
+    def _write_result(self) -> None:
+        if not self.result_file or self.engine is None:
+            return
+        sc = self.engine.scenario
+        result = {"done": bool(sc.done), "ended": self.ended or "failed", "sim_s": round(sc.t_ns / 1e9, 3),
+                  "laps": int(sc.line.laps_done(sc.driver.s)), "driver": "stack" if self.commander else "truth",
+                  **({k: int(v) for k, v in self.commander.progress().items()} if self.commander else {})}
+        try:
+            Path(self.result_file).write_text(json.dumps(result))
+        except OSError as e:
+            log.warning("result not written to %s: %s", self.result_file, e)
 
     def progress(self) -> dict[str, float]:
         e = self.engine
@@ -220,6 +318,8 @@ class LiveSim:
         out = {"sim_s": sc.t_ns / 1e9, "lap": float(sc.line.laps_done(sc.driver.s)), "done": float(sc.done),
                "lag_ms": self.lag_ns / 1e6, "clock_sim": float(self.clock == "sim"),
                **{f"sent.{k}": float(v) for k, v in (self.transports.counts if self.transports else {}).items()}}
+        if self.commander is not None:
+            out.update(self.commander.progress())
         rate = self._rate.rate()
         if rate is not None:
             out["real_time_factor"] = round(rate, 3)

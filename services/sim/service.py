@@ -1,4 +1,8 @@
-"""`fsd service sim`: the live simulated car as a service ([sim] in the car config picks the scenario)."""
+"""`fsd service sim`: the live simulated car as a service ([sim] in the car config picks the scenario).
+
+[sim] driver = "truth" (the reference driver on its line, default) | "stack": the car driven by the DV_* frames
+on its vehicle bus (services/sim/live.py BusCommander; `fsd run --mission M`). [sim] result_file: the run's
+outcome as JSON at the end (done, sim time, laps; `fsd run` sets one in its run folder)."""
 
 from __future__ import annotations
 
@@ -27,7 +31,8 @@ class SimCore(ServiceCore):
 def build(config: CarConfig) -> tuple[ServiceCore, Sequence[Source]]:
     from services.sim.cli import load_track
     from services.sim.engine import SimEngine
-    from services.sim.live import CAN_STAMPS, LiveSim
+    from services.sim.live import CAN_STAMPS, DRIVERS, BusCommander, LiveSim
+    from services.sim.vehicle import VehicleParams
 
     track_spec = config.get("sim.track", str, "autocross")
     laps = config.get("sim.laps", int, 0) or None
@@ -38,16 +43,22 @@ def build(config: CarConfig) -> tuple[ServiceCore, Sequence[Source]]:
     can_stamps = config.get("sim.can_stamps", str, "receive")
     clock = mode_from_config(config)  # "sim": publish fsd/clock, the services' time base
     clock_file = file_from_config(config)  # and this machine's fast path of it
+    driver = config.get("sim.driver", str, "truth")
+    result_file = config.get("sim.result_file", str, "")
 
     # a bad track or fault spec fails the service here, before Zenoh, in one line (not in the source thread)
     track = load_track(track_spec, laps)
     FaultPlan.parse(faults, seed)
     if can_stamps not in CAN_STAMPS:
         raise ConfigError("sim.can_stamps", f"expected one of {CAN_STAMPS}, got {can_stamps!r}")
+    if driver not in DRIVERS:
+        raise ConfigError("sim.driver", f"expected one of {DRIVERS}, got {driver!r}")
+    commander = BusCommander(VehicleParams()) if driver == "stack" else None
 
     def make_engine(epoch_ns: int) -> SimEngine:
         return SimEngine(config, track, seed=seed, lidar=lidar,
-                         faults=FaultPlan.parse(faults, seed), epoch_ns=epoch_ns)
+                         faults=FaultPlan.parse(faults, seed), epoch_ns=epoch_ns, commander=commander)
 
-    live = LiveSim(make_engine, config, speed=speed, can_stamps=can_stamps, clock=clock, clock_file=clock_file)
+    live = LiveSim(make_engine, config, speed=speed, can_stamps=can_stamps, clock=clock, clock_file=clock_file,
+                   commander=commander, result_file=result_file)
     return SimCore(live), [live]

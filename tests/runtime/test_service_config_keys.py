@@ -23,6 +23,12 @@ CASES = [
     ("estimator", "services.estimator.output_rate_hz", "x"),
     ("slam", "services.slam.bogus", 1),
     ("slam", "services.slam.max_range_m", "abc"),
+    ("planner", "services.planner.bogus", 1),
+    ("planner", "services.planner.laps", "ten"),
+    ("control", "services.control.bogus", 1),
+    ("control", "services.control.period_s", "fast"),
+    ("control", "services.control.watchdog.state_timeout_s", "soon"),
+    ("control", "services.control.car.bogus", 1),
 ]
 
 
@@ -37,6 +43,7 @@ def test_a_bad_key_is_an_input_error_naming_it(service: str, key: str, value: ob
 
 def test_the_default_config_builds_every_service_without_a_key_error() -> None:
     config = carconfig.load(None)
-    for service in ("lidar", "slam", "estimator"):  # no device opened at build (the sources run in the node)
+    # no device opened at build (the sources run in the node)
+    for service in ("lidar", "slam", "estimator", "planner", "control"):
         core, _ = importlib.import_module(f"services.{service}.service").build(config)
         assert core.name == service
