@@ -24,7 +24,7 @@ from pathlib import Path
 
 from services import registry
 from services.common.errors import InputError
-from services.control.as_state import MISSIONS
+from services.control.as_state import MISSIONS, AsState
 from services.recorder import mcap_io
 from services.runtime import carconfig
 from services.runtime.loopback import free_port
@@ -34,7 +34,7 @@ PY = sys.executable
 # Services started by `fsd run` besides the simulator, in pipeline order (those that exist): the supervisor stops
 # them in this order, so what each flushes on its way out reaches the next one and the recording.
 PIPELINE = ("gateway", "ins", "estimator", "lidar", "slam")
-DRIVING = ("planner", "control")  # with --mission
+DRIVING = ("planner", "control")  # with --mission, stopped first: no command goes out once the gateway is gone
 RECORDER_CONNECT_S = 60.0
 LINGER_S = 1.5  # after the car stops: let the last messages flow through the pipeline into the recording
 LAG_WARN_MS = 500.0  # --clock wall: warn whenever the simulator is this far behind real time
@@ -172,7 +172,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         # a restarted gateway continues from its last clock fit instead of waiting for new PPS pulses
         "services.gateway.clock_state_file": str((run_dir / "gateway_clock.json").resolve()),
     }
-    services = [s for s in PIPELINE + (DRIVING if args.mission else ()) if s in registry.BUILDERS]
+    services = [s for s in (DRIVING if args.mission else ()) + PIPELINE if s in registry.BUILDERS]
     driver = f"mission {args.mission}, driven by the stack" if args.mission else "truth driver"
     print(f"fsd run: {args.track} ({driver}), router {endpoint}, services sim + {', '.join(services)}, "
           f"recording to {mcap_path}", flush=True)
@@ -220,7 +220,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.mission:
         print(f"fsd run: mission {args.mission} {'COMPLETED' if summary['completed'] else 'NOT completed'} "
               f"({result.get('ended', 'no result')}; {result.get('sim_s', 0.0):.1f} s simulated, "
-              f"{result.get('dv.frames', 0)} DV frames received, AS state {result.get('dv.as_state', '-')}, "
+              f"{result.get('dv.frames', 0)} DV frames received, AS {_as_name(result.get('dv.as_state'))}, "
               f"{result.get('dv.timeouts', 0)} command timeouts)", flush=True)
     if sup.failure is not None:  # a child's bad input, or the simulator died: no report of a broken run
         why = f"run stopped: {sup.failure} (logs in {run_dir / 'logs'})"
@@ -228,11 +228,18 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise InputError(why)
         print(f"fsd run: {why}", file=sys.stderr, flush=True)
         return 1
-    report, failed = _report(mcap_path, run_dir, args.config, overrides)
+    report, failed = _report(mcap_path, run_dir, args.config, overrides) if not args.no_report else (None, False)
     if report is not None:
         print(report)
     completed = summary["completed"] or not args.mission
     return 0 if (sim_child.finished or args.duration) and completed and not failed else 1
+
+
+def _as_name(state: object) -> str:
+    try:
+        return AsState(int(state)).name  # type: ignore[call-overload]
+    except (TypeError, ValueError):
+        return "-"
 
 
 def _meta_args(args: argparse.Namespace) -> list[str]:
@@ -275,5 +282,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "this machine's clock (wall: as on the car, honest only while the simulator keeps real time)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: when the car is done)")
     p.add_argument("--out-dir", default="runs", help="parent folder of the run folder")
+    p.add_argument("--no-report", action="store_true",
+                   help="no report: skip re-processing the recording offline (the summary and the recording only)")
     p.add_argument("--connect", help="router endpoint (default: a free loopback port)")
     p.set_defaults(func=cmd_run)

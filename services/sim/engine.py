@@ -16,7 +16,7 @@ from __future__ import annotations
 import bisect
 import heapq
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,6 +80,9 @@ class SimEngine:
         self.dcu = DeviceClock(config.get("sim.clocks.dcu_offset_s", float, 0.0),
                                config.get("sim.clocks.dcu_drift_ppm", float, 0.0))
         self.t_max_ns = int(t_max_s * NS_PER_S)
+        # once the car is done, the run goes on while this says so (t_ns): the live car waits for its AS to
+        # report the mission finished (services/sim/live.py BusCommander.runs_on); None: it ends at done
+        self.runs_on: Callable[[int], bool] | None = None
         self.truth_period_ns = round(NS_PER_S / TRUTH_RATE_HZ)
         self._next_truth = 0
         self._next_pps = 0
@@ -245,7 +248,8 @@ class SimEngine:
             horizon = self.epoch_ns + truth.t_ns
             while heap and heap[0][0] <= horizon:
                 yield heapq.heappop(heap)[2]
-            if truth.done or truth.t_ns >= self.t_max_ns:
+            if (truth.done and not (self.runs_on is not None and self.runs_on(truth.t_ns))) \
+                    or truth.t_ns >= self.t_max_ns:
                 break
             truth = self.scenario.step()
         for e in map(self._can_emission, self.can.drain()):

@@ -126,13 +126,17 @@ class BusCommander:
     are held until the first command and whenever none came for `timeout_s` of simulated time (the car's own
     command timeout; counted), and the EBS (full brakes) follows DV_AS_State = EMERGENCY. `over`: the AS
     reported FINISHED or EMERGENCY and the car has been at rest for `rest_s`: the run is over whether or not
-    the car reached the stop zone (the simulator's `done`)."""
+    the car reached the stop zone (the simulator's `done`). A car that is done runs on (`runs_on`) until then,
+    at most `finish_s`: the run ends with the AS finished, not with a watchdog tripping as the simulator stops."""
 
-    def __init__(self, params: VehicleParams, timeout_s: float = 0.5, rest_s: float = 1.0) -> None:
+    def __init__(self, params: VehicleParams, timeout_s: float = 0.5, rest_s: float = 1.0,
+                 finish_s: float = 5.0) -> None:
         from services.sim.closed_loop import DvActuators
 
         self.actuators = DvActuators(params)
         self.timeout_ns, self.rest_ns = round(timeout_s * NS_PER_S), round(rest_s * NS_PER_S)
+        self.finish_ns = round(finish_s * NS_PER_S)
+        self._done_at: int | None = None
         self._lock = threading.Lock()
         self._seen = 0
         self._last_ns: int | None = None  # simulated time the newest command arrived by
@@ -174,6 +178,11 @@ class BusCommander:
         else:
             self._rest_since = None
         return command
+
+    def runs_on(self, t_ns: int) -> bool:
+        """Asked at each step once the car is done: go on until `over`, at most finish_s."""
+        self._done_at = t_ns if self._done_at is None else self._done_at
+        return not self.over and t_ns - self._done_at < self.finish_ns
 
     def progress(self) -> dict[str, float]:
         a = self.actuators
@@ -223,6 +232,9 @@ class LiveSim:
         # time is the host's GPS time (building the engine takes a fraction of a second).
         epoch = (unix_to_gps_ns(time.time_ns()) // NS_PER_S + 2) * NS_PER_S
         self.engine = engine = self.make_engine(epoch)
+        cmd = self.commander
+        if cmd is not None:
+            engine.runs_on = cmd.runs_on
         wait_ns = epoch - unix_to_gps_ns(time.time_ns())
         if wait_ns > 0:
             time.sleep(wait_ns / 1e9)
@@ -237,7 +249,6 @@ class LiveSim:
         # a sweep's packets leave together (1 us apart): one send loop for each such burst
         burst: list[bytes] = []
         lidar = transports.lidar
-        cmd = self.commander
         if cmd is not None:
             threading.Thread(target=cmd.read, args=(transports.buses[DV_BUS], stop), name="dv-commands",
                              daemon=True).start()
@@ -252,7 +263,7 @@ class LiveSim:
                 if stop.is_set():
                     self.ended = "stopped"
                     break
-                if cmd is not None and cmd.over:
+                if cmd is not None and cmd.over and not engine.scenario.done:
                     self.ended = "at rest, AS finished or emergency"
                     break
                 t = e.t_ns

@@ -95,3 +95,17 @@ def test_a_moving_car_is_not_over() -> None:
     for t in range(0, 500, 10):
         cmd(t * MS, VehicleState(vx=2.0))
     assert not cmd.over
+
+
+def test_a_done_car_runs_on_until_its_as_finished_at_most_finish_s() -> None:
+    cmd = BusCommander(VehicleParams(), rest_s=0.5, finish_s=3.0)
+    st = VehicleState()
+    assert cmd.runs_on(10_000 * MS)  # done at 10 s, the AS still DRIVING: on
+    (status,) = _frames({"DV_Status": {"DV_AS_State": float(AsState.FINISHED)}})
+    cmd.on_frame(status.arbitration_id, bytes(status.data))
+    cmd(10_100 * MS, st)
+    assert cmd.runs_on(10_100 * MS)
+    cmd(10_600 * MS, st)  # at rest 0.5 s with the AS finished: over
+    assert cmd.over and not cmd.runs_on(10_600 * MS)
+    never = BusCommander(VehicleParams(), finish_s=3.0)  # an AS that never finishes: 3 s, then the run ends
+    assert never.runs_on(10_000 * MS) and never.runs_on(12_999 * MS) and not never.runs_on(13_000 * MS)

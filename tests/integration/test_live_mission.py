@@ -1,0 +1,86 @@
+"""The live closed loop, as `fsd run --mission acceleration` runs it: router, simulator, drivers, estimator, lidar,
+slam, planner, control and recorder as processes; the car drives itself on its own perception through the CAN
+command path (control -> fsd/cmd/can -> gateway -> DV_* frames on the fsdloop bus -> the simulated car).
+
+Bounded: the READY -> go wait shortened to 1 s (rules: 5 s) and no offline report, ~14 s simulated; about a
+minute on a loaded 2-core machine (the simulator runs at ~0.25x real time there).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from schemas import decode, keys
+from services.control.as_state import AsState
+from services.recorder import mcap_io
+
+ROOT = Path(__file__).resolve().parents[2]
+DEADLINE_S = 240  # a failed run is cut off here; a good one ends when the car stands in the stop zone
+
+
+@pytest.fixture(scope="module")
+def mission_run(tmp_path_factory) -> dict:
+    out = tmp_path_factory.mktemp("mission")
+    cmd = [sys.executable, "-m", "services.cli.main", "run", "--mission", "acceleration", "--seed", "0",
+           "--no-report", "--out-dir", str(out), "--set", "services.control.watchdog.ready_min_s=1.0"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)
+    try:
+        text, _ = proc.communicate(timeout=DEADLINE_S)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGINT)
+        text, _ = proc.communicate(timeout=30)
+        pytest.fail(f"fsd run --mission did not end within {DEADLINE_S} s:\n{text[-4000:]}")
+    runs = sorted(out.iterdir())
+    assert runs and (runs[-1] / "summary.json").exists(), f"no summary (exit {proc.returncode}):\n{text[-4000:]}"
+    run = runs[-1]
+    counts: Counter[str] = Counter()
+    states: list[int] = []
+    for rec in mcap_io.read_records(run / "run.mcap"):
+        counts[rec.key] += 1
+        if rec.key == keys.AS_STATUS.key():
+            states.append(decode(rec.key, rec.payload).state)
+    with open(run / "run.mcap", "rb") as f:
+        meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    return {"rc": proc.returncode, "text": text, "summary": json.loads((run / "summary.json").read_text()),
+            "counts": counts, "states": states, "meta": meta.get("fsd", {})}
+
+
+def test_the_car_completes_the_mission_on_its_own(mission_run) -> None:
+    s = mission_run["summary"]
+    assert mission_run["rc"] == 0, mission_run["text"][-3000:]
+    assert s["completed"] is True and s["sim"]["done"] is True, s["sim"]
+    assert s["mission"] == "acceleration" and s["driver"] == "stack"
+    assert "mission acceleration COMPLETED" in mission_run["text"]
+    assert s["restarts"] == {k: 0 for k in s["restarts"]}
+    # the car's side: every control cycle's frames arrived, decoded, never late by the command timeout
+    sim = s["sim"]
+    assert sim["dv.frames"] >= 4 * 50 * 5, sim  # 4 DV frames every 10 ms over >= 5 s simulated
+    assert sim["dv.bad"] == 0 and sim["dv.timeouts"] == 0, sim
+
+
+def test_the_as_went_ready_driving_finished_and_never_emergency(mission_run) -> None:
+    # the simulator runs on after the car is done until its AS reports FINISHED: no watchdog trips at the end
+    assert mission_run["states"] == [AsState.OFF, AsState.READY, AsState.DRIVING, AsState.FINISHED]
+    assert mission_run["summary"]["sim"]["dv.as_state"] == AsState.FINISHED
+
+
+def test_the_recording_holds_the_loop_and_its_metadata(mission_run) -> None:
+    c = mission_run["counts"]
+    assert c[keys.PLANNED_PATH.key()] > 20  # 10 Hz
+    # each command encoded and written (the control stops before the gateway: at most a cycle's in flight)
+    assert c[keys.CAN_TX.key("vehicle")] > 1000
+    assert abs(c[keys.CAN_COMMAND.key("vehicle")] - c[keys.CAN_TX.key("vehicle")]) <= 8
+    assert c[keys.TRUTH_STATE.key()] > 1000 and c[keys.AS_STATUS.key()] >= 3
+    meta = mission_run["meta"]
+    assert {k: meta.get(k) for k in ("track", "mission", "driver", "seed")} == {
+        "track": "acceleration", "mission": "acceleration", "driver": "stack", "seed": "0"}
