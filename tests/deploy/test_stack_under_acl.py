@@ -12,11 +12,12 @@ from services.runtime import healthcheck
 from tests.conftest import PY, ROOT, free_port, spawn, stop, wait_for
 from tests.deploy.helpers import Inbox
 
-STACK = ("sim", "gateway", "ins", "lidar", "estimator", "slam")
+STACK = ("sim", "gateway", "ins", "lidar", "estimator", "slam", "planner", "control")
 # One output per service that shows its data (not just its health) passed the router; slam's map and pose
 # take many scans, so its keys are covered by the published-keys check once it reports them.
 SIGNATURE = {"sim": "fsd/truth/state", "gateway": "fsd/raw/can/vehicle", "ins": "fsd/sensor/imu",
-             "lidar": "fsd/perception/cones", "estimator": "fsd/state"}
+             "lidar": "fsd/perception/cones", "estimator": "fsd/state",
+             "control": "fsd/control/status"}  # (its commands: refused by the closed allow-list)
 
 
 def test_sim_stack_publishes_everything_through_the_acl(car_router, login, monkeypatch, tmp_path) -> None:
