@@ -9,12 +9,7 @@ minute on a loaded 2-core machine (the simulator runs at ~0.25x real time there)
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
 from collections import Counter
-from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
@@ -22,27 +17,17 @@ from mcap.reader import make_reader
 from schemas import decode, keys
 from services.control.as_state import AsState
 from services.recorder import mcap_io
+from tests.integration.fsd_run import run_to_end
 
-ROOT = Path(__file__).resolve().parents[2]
 DEADLINE_S = 240  # a failed run is cut off here; a good one ends when the car stands in the stop zone
 
 
 @pytest.fixture(scope="module")
 def mission_run(tmp_path_factory) -> dict:
-    out = tmp_path_factory.mktemp("mission")
-    cmd = [sys.executable, "-m", "services.cli.main", "run", "--mission", "acceleration", "--seed", "0",
-           "--no-report", "--out-dir", str(out), "--set", "services.control.watchdog.ready_min_s=1.0"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)
-    try:
-        text, _ = proc.communicate(timeout=DEADLINE_S)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGINT)
-        text, _ = proc.communicate(timeout=30)
-        pytest.fail(f"fsd run --mission did not end within {DEADLINE_S} s:\n{text[-4000:]}")
-    runs = sorted(out.iterdir())
-    assert runs and (runs[-1] / "summary.json").exists(), f"no summary (exit {proc.returncode}):\n{text[-4000:]}"
-    run = runs[-1]
+    rc, text, run = run_to_end(["--mission", "acceleration", "--seed", "0", "--no-report",
+                                "--set", "services.control.watchdog.ready_min_s=1.0"],
+                               tmp_path_factory.mktemp("mission"), DEADLINE_S)
+    assert run and (run / "summary.json").exists(), f"no summary (exit {rc}):\n{text[-4000:]}"
     counts: Counter[str] = Counter()
     states: list[int] = []
     for rec in mcap_io.read_records(run / "run.mcap"):
@@ -51,7 +36,7 @@ def mission_run(tmp_path_factory) -> dict:
             states.append(decode(rec.key, rec.payload).state)
     with open(run / "run.mcap", "rb") as f:
         meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
-    return {"rc": proc.returncode, "text": text, "summary": json.loads((run / "summary.json").read_text()),
+    return {"rc": rc, "text": text, "summary": json.loads((run / "summary.json").read_text()),
             "counts": counts, "states": states, "meta": meta.get("fsd", {})}
 
 

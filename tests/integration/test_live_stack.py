@@ -10,15 +10,11 @@ within the tolerance of its offline twin.
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
+from tests.integration.fsd_run import run_to_end
+
 DEADLINE_S = 480  # the run (~8 s simulated; slower than real time on a loaded 2-core machine) plus its report
 # alignment rejections that mean a state came too late or never (services/runtime/align.py), and the old ones
 NO_STATE = ("rejected.wait_expired", "rejected.queue_full", "rejected.no_state", "motion_uncorrected")
@@ -26,22 +22,11 @@ NO_STATE = ("rejected.wait_expired", "rejected.queue_full", "rejected.no_state",
 
 @pytest.fixture(scope="module")
 def live_run(tmp_path_factory) -> dict:
-    out = tmp_path_factory.mktemp("live")
-    cmd = [sys.executable, "-m", "services.cli.main", "run", "--track", "acceleration", "--seed", "0",
-           "--out-dir", str(out)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)
-    try:
-        text, _ = proc.communicate(timeout=DEADLINE_S)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGINT)
-        text, _ = proc.communicate(timeout=30)
-        pytest.fail(f"fsd run did not end within {DEADLINE_S} s:\n{text[-4000:]}")
-    runs = sorted(out.iterdir())
-    assert runs and (runs[-1] / "report.json").exists(), f"no report (exit {proc.returncode}):\n{text[-4000:]}"
-    report = json.loads((runs[-1] / "report.json").read_text())
-    return {"rc": proc.returncode, "text": text, "report": report,
-            "summary": json.loads((runs[-1] / "summary.json").read_text())}
+    rc, text, run = run_to_end(["--track", "acceleration", "--seed", "0"], tmp_path_factory.mktemp("live"),
+                               DEADLINE_S)
+    assert run and (run / "report.json").exists(), f"no report (exit {rc}):\n{text[-4000:]}"
+    report = json.loads((run / "report.json").read_text())
+    return {"rc": rc, "text": text, "report": report, "summary": json.loads((run / "summary.json").read_text())}
 
 
 def test_the_run_finishes_and_no_service_failed(live_run):
