@@ -65,7 +65,8 @@ def _progress(sup) -> str | None:
     else:
         warn = f"  (WARNING: simulator {lag:.0f} ms behind real time: receive stamps off by that)" if lag > 50 else ""
         unit = "msg/s"
-    return (f"lap {int(d.get('lap', 0))}  sim time {d.get('sim_s', 0.0):6.1f} s{warn}  "
+    drive = f"AS {_as_name(d['dv.as_state'])}  " if "dv.as_state" in d else ""
+    return (f"lap {int(d.get('lap', 0))}  {drive}sim time {d.get('sim_s', 0.0):6.1f} s{warn}  "
             f"out {unit} {' '.join(f'{k}={v}' for k, v in rates.items())}")
 
 

@@ -31,7 +31,7 @@ class SimCore(ServiceCore):
 def build(config: CarConfig) -> tuple[ServiceCore, Sequence[Source]]:
     from services.sim.cli import load_track
     from services.sim.engine import SimEngine
-    from services.sim.live import CAN_STAMPS, DRIVERS, BusCommander, LiveSim
+    from services.sim.live import CAN_STAMPS, DRIVERS, DV_BUS, BusCommander, LiveSim
     from services.sim.vehicle import VehicleParams
 
     track_spec = config.get("sim.track", str, "autocross")
@@ -53,6 +53,8 @@ def build(config: CarConfig) -> tuple[ServiceCore, Sequence[Source]]:
         raise ConfigError("sim.can_stamps", f"expected one of {CAN_STAMPS}, got {can_stamps!r}")
     if driver not in DRIVERS:
         raise ConfigError("sim.driver", f"expected one of {DRIVERS}, got {driver!r}")
+    if driver == "stack" and DV_BUS not in config.section("interfaces.can"):
+        raise ConfigError("sim.driver", f"stack: the car's commands come on [interfaces.can.{DV_BUS}], not configured")
     commander = BusCommander(VehicleParams()) if driver == "stack" else None
 
     def make_engine(epoch_ns: int) -> SimEngine:
