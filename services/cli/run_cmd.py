@@ -3,14 +3,14 @@
 Writes runs/<timestamp>/run.mcap (plus logs/, status.json, summary.json, report.json), shows progress (lap,
 time, message rates) and ends with a summary and the report: what the services published live against the same
 recording re-processed offline from its raw keys, per figure, and the services that failed (exit 1).
+The run's ports and device paths are chosen per run and handed to the children through
+$FSD_CONFIG_OVERRIDES, so two runs never collide.
 
 `--mission M`: the live closed loop (issue #16). The planner and control run too, the simulator is the car
 driven by the DV_* frames the gateway writes to its vehicle bus ([sim] driver = "stack"; the gateway's command
 allow-list opened by closed_loop.driving_config), the track defaults to the mission's, and the summary says
 whether the mission completed (the simulator's done flag: at rest in the stop zone after the laps). Without it
 the truth driver drives, as before.
-The run's ports and device paths are chosen per run and handed to the children through
-$FSD_CONFIG_OVERRIDES, so two runs never collide.
 """
 
 from __future__ import annotations
