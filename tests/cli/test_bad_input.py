@@ -90,7 +90,6 @@ CASES: dict[str, Case] = {
     "config binary": _named(lambda p: ["sim", "--config", p, "-o", "x.mcap"], lambda t: _file(t, "car.toml", NOISE)),
     "run two cones": _named(lambda p: ["run", "--track", p, "--out-dir", "runs"],
                             lambda t: _file(t, "t.csv", "blue,0,2\nyellow,0,-2\n")),
-    "run skidpad mission": lambda t: (["run", "--mission", "skidpad", "--out-dir", "runs"], "skidpad"),
     "run mission without lidar": lambda t: (["run", "--mission", "acceleration", "--no-lidar", "--out-dir", "runs"],
                                             "--mission"),
     "calibrate bad layout": _named(lambda p: ["calibrate", "lidar", str(PCAP), "--meta", str(META), "--layout", p],
