@@ -263,7 +263,8 @@ def _report(mcap_path: Path, run_dir: Path, config_path: str | None, overrides: 
           flush=True)
     try:
         report = rerun_report(mcap_io.read_records(mcap_path), carconfig.load(config_path, overrides),
-                              progress=lambda line: print(f"fsd run: offline {line}", flush=True))
+                              progress=lambda line: print(f"fsd run: offline {line}", flush=True),
+                              metadata=mcap_io.read_metadata(mcap_path))  # the mission section (track, laps, driver)
     except EvalError as e:
         return f"no evaluation: {e}", True
     (run_dir / "report.json").write_text(json.dumps(public(report), indent=2))

@@ -124,7 +124,9 @@ def test_bandwidth_cap_paces_a_bulk_transfer(sink: Sink) -> None:
         took = time.monotonic() - t0
         assert link.stats.bytes_up == len(data)
     assert sink.received() == data
-    assert 0.45 <= took <= 0.9, took  # 1.05 MB / 2 MB/s = 0.52 s
+    # 1.05 MB / 2 MB/s = 0.52 s: never faster (the cap holds); slower by the pacing thread's wake-ups, which a
+    # busy 2-core CI machine delays (0.55-0.9 s quiet, 1.63 s measured under load), so only a gross bound above
+    assert 0.45 <= took <= 2.5, took
 
 
 def test_stall_holds_everything_then_delivers_it_in_order(sink: Sink) -> None:
