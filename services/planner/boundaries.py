@@ -27,48 +27,72 @@ class BoundaryParams:
     lane_max: float = 7.0
     half_lane: float = 1.75  # [m] offset of a boundary seen alone
     min_spacing: float = 0.5  # [m] midline points closer than this are merged
+    max_cones: int = 24  # per boundary chain: ~100 m of track ahead, more than the speed profile needs to stop
+    # from v_max; a whole frozen map (trackdrive: ~300 cones) chained every cycle cost 20-40 ms
 
 
 def order_chain(xy: np.ndarray, start: np.ndarray, heading: float, p: BoundaryParams,
                 either: np.ndarray | None = None, side: float = 0.0) -> np.ndarray:
     """The points of `xy` in driving order from `start` along `heading`: the greedy chain of the module doc.
     `either`: cones that may belong to this boundary (orange ones: timing lines, lanes) when they lie on its
-    `side` of the chain's direction (+1 left, -1 right) or ahead of it, not across the lane."""
+    `side` of the chain's direction (+1 left, -1 right) or ahead of it, not across the lane.
+
+    Each step takes the nearest free point within `max_step` that passes the turn and side rules; the points'
+    neighbours within `max_step` are sorted by distance once (one matrix), so a step reads a few candidates
+    instead of measuring every point (a plan chains ~100-300 map cones every 100 ms)."""
     own = np.asarray(xy, float).reshape(-1, 2)
     extra = np.zeros((0, 2)) if either is None else np.asarray(either, float).reshape(-1, 2)
     pts = np.vstack([own, extra])
-    is_extra = np.arange(len(pts)) >= len(own)
-    free = np.ones(len(pts), bool)
+    n = len(pts)
+    if n == 0:
+        return np.zeros((0, 2))
+    n_own = len(own)
+    px, py = pts[:, 0].tolist(), pts[:, 1].tolist()
+    start = np.asarray(start, float)
+    dist = np.hypot(pts[:, None, 0] - pts[None, :, 0], pts[:, None, 1] - pts[None, :, 1])
+    from_start = np.hypot(pts[:, 0] - start[0], pts[:, 1] - start[1])
+    cos_max = math.cos(p.max_turn)
+    free = [True] * n
     out: list[int] = []
-    pos = np.asarray(start, float)
-    direction = np.array([math.cos(heading), math.sin(heading)])
-    while free.any():
-        d = pts - pos
-        dist = np.hypot(d[:, 0], d[:, 1])
-        cos_turn = (d @ direction) / np.maximum(dist, 1e-9)
-        lateral = direction[0] * d[:, 1] - direction[1] * d[:, 0]
-        ok = free & (dist <= p.max_step) & (cos_turn >= math.cos(p.max_turn)) & (dist > 1e-6)
-        ok &= ~is_extra | (side * lateral >= -0.5)
-        if not ok.any():
+    x, y = float(start[0]), float(start[1])
+    ux, uy = math.cos(heading), math.sin(heading)
+    row = from_start
+    while len(out) < p.max_cones:
+        order = np.argsort(row, kind="stable")
+        chosen = -1
+        for j in order[: int(np.count_nonzero(row <= p.max_step))].tolist():
+            if not free[j]:
+                continue
+            dx, dy = px[j] - x, py[j] - y
+            d = math.hypot(dx, dy)
+            if d <= 1e-6 or (dx * ux + dy * uy) / d < cos_max:
+                continue
+            if j >= n_own and side * (ux * dy - uy * dx) < -0.5:
+                continue
+            chosen = j
             break
-        i = int(np.flatnonzero(ok)[np.argmin(dist[ok])])
-        free[i] = False
-        out.append(i)
+        if chosen < 0:
+            break
+        free[chosen] = False
+        out.append(chosen)
         if len(out) > 1:  # cone to cone (the car to the first cone is no direction of the boundary)
-            step = pts[i] - pos
-            direction = step / max(float(np.hypot(*step)), 1e-9)
-        pos = pts[i]
+            d = math.hypot(px[chosen] - x, py[chosen] - y)
+            ux, uy = (px[chosen] - x) / max(d, 1e-9), (py[chosen] - y) / max(d, 1e-9)
+        x, y = px[chosen], py[chosen]
+        row = dist[chosen]
     return pts[out] if out else np.zeros((0, 2))
 
 
-def _nearest_on_polyline(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
+def _nearest_on_polyline(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """For each of `points` (M, 2), the nearest point on the polyline `poly` (K, 2)."""
     if len(poly) == 1:
-        return poly[0]
-    a, b = poly[:-1], poly[1:]
-    ab = b - a
-    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0.0, 1.0)
-    q = a + t[:, None] * ab
-    return q[np.argmin(np.hypot(*(q - p).T))]
+        return np.repeat(poly[:1], len(points), axis=0)
+    a, ab = poly[:-1], np.diff(poly, axis=0)  # (K-1, 2)
+    ap = points[:, None, :] - a[None, :, :]  # (M, K-1, 2)
+    t = np.clip((ap * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+    q = a[None] + t[..., None] * ab[None]
+    best = np.argmin(np.hypot(*(q - points[:, None, :]).transpose(2, 0, 1)), axis=1)
+    return q[np.arange(len(points)), best]
 
 
 def _offset(chain: np.ndarray, side: float, half: float, start: np.ndarray, heading: float) -> np.ndarray:
@@ -97,11 +121,12 @@ def midline(xy: np.ndarray, colour: np.ndarray, start: np.ndarray, heading: floa
         if not len(chain):
             continue
         alone = _offset(chain, inward, p.half_lane, start, heading)
-        for c, c_alone in zip(chain, alone, strict=True):
-            if not len(other):
+        nearest = _nearest_on_polyline(chain, other) if len(other) else None
+        for i, (c, c_alone) in enumerate(zip(chain, alone, strict=True)):
+            if nearest is None:
                 mids.append(c_alone)
                 continue
-            q = _nearest_on_polyline(c, other)
+            q = nearest[i]
             gap = float(np.hypot(*(c - q)))
             if p.lane_min <= gap <= p.lane_max:
                 mids.append((c + q) / 2)
@@ -111,7 +136,8 @@ def midline(xy: np.ndarray, colour: np.ndarray, start: np.ndarray, heading: floa
         return np.zeros((0, 2))
     pts = np.asarray(mids)
     # the midpoints in driving order: the same chain rule, a lane's midpoints being closer than its cones
-    pts = order_chain(pts, start, heading, BoundaryParams(max_step=p.max_step * 1.5, max_turn=p.max_turn))
+    pts = order_chain(pts, start, heading, BoundaryParams(max_step=p.max_step * 1.5, max_turn=p.max_turn,
+                                                          max_cones=2 * p.max_cones))
     keep = [0]
     for i in range(1, len(pts)):
         if np.hypot(*(pts[i] - pts[keep[-1]])) >= p.min_spacing:
