@@ -54,6 +54,7 @@ class LoopParams:
     fov_deg: float = 75.0  # half angle
     stop_after_m: float = 18.0
     crossing_m: float = 3.0  # the car within this of the timing line's centre: a crossing
+    state_lost_at_s: float | None = None  # a fault: no state from this simulated time on (the estimator killed)
 
 
 class InProcessStack:
@@ -118,6 +119,9 @@ class TruthFeed:
                              xy=self.track.cones_xy[seen], cov=np.zeros((n, 2, 2)),
                              colour=self.track.colours[seen].astype(np.uint8), sightings=np.ones(n, np.uint32))
             out += stack.publish(keys.SLAM_MAP.key(), cmap, "")
+        lost = self.loop.state_lost_at_s
+        if lost is not None and now_ns - SIM_EPOCH_NS >= round(lost * 1e9):
+            return out
         state = m.VehicleState(header=Header(now_ns, 0, "enu"), x=np.array([x, y, st.yaw, vx, vy, st.r]),
                                cov=np.eye(6) * 1e-6, flags=0, newest_age_ns=0, accel=np.zeros(2))
         return out + stack.publish(keys.STATE.key(), state, "")
