@@ -131,17 +131,33 @@ def counters(max_items: int = 256) -> Kind:
 
 
 def array(dtype: str, shape: tuple[int, ...], nan_ok: bool = False) -> Kind:
-    """A numeric array as [dtype, shape, raw little-endian bytes]; -1 in ``shape`` is a free dimension."""
+    """A numeric array as [dtype, shape, raw little-endian bytes]; -1 in ``shape`` is a free dimension.
+
+    A fixed-shape array (no -1) that is exactly what the schema says takes a fast path each way (a message is
+    mostly small fixed arrays: a 3-vector's full checks cost ~8 µs of a 39 µs IMU decode); anything else goes
+    through the full checks, which name what is wrong."""
     dt = np.dtype(dtype).newbyteorder("<")
     check_finite = dt.kind == "f" and not nan_ok
+    fixed = tuple(shape) if all(s != -1 for s in shape) else None
+    fixed_list = list(shape)
+    fixed_bytes = math.prod(shape) * dt.itemsize if fixed is not None else -1
+    small = fixed is not None and math.prod(shape) <= SMALL_ARRAY
+
+    def finite(a: np.ndarray) -> bool:
+        if small:  # a Python loop beats two numpy calls on a handful of numbers
+            return all(map(math.isfinite, a.ravel().tolist()))
+        return bool(np.isfinite(a).all())
 
     def check_shape(a: np.ndarray) -> None:
         if a.ndim != len(shape) or any(s != -1 and s != n for s, n in zip(shape, a.shape, strict=False)):
             raise FieldError(f"shape {a.shape} does not match {shape}")
-        if check_finite and a.size and not np.isfinite(a).all():
+        if check_finite and a.size and not finite(a):
             raise FieldError("non-finite value in array")
 
     def to_wire(v: Any) -> list[Any]:
+        if (type(v) is np.ndarray and v.dtype == dt and v.shape == fixed and v.flags.c_contiguous
+                and (not check_finite or finite(v))):
+            return [dt.str, fixed_list, v.tobytes()]
         a = np.asarray(v)
         if a.dtype != dt:
             if a.dtype.kind in "fiub" and dt.kind in "fiu":
@@ -152,6 +168,16 @@ def array(dtype: str, shape: tuple[int, ...], nan_ok: bool = False) -> Kind:
         return [dt.str, list(a.shape), np.ascontiguousarray(a).tobytes()]
 
     def from_wire(v: Any) -> np.ndarray:
+        if fixed is not None and type(v) is list and len(v) == 3:
+            dstr, shp, data = v
+            if (dstr == dt.str and shp == fixed_list and _ints(shp) and type(data) is bytes
+                    and len(data) == fixed_bytes):
+                a = np.frombuffer(data, dtype=dt).reshape(fixed)
+                if not check_finite or finite(a):
+                    return a
+        return checked_from_wire(v)
+
+    def checked_from_wire(v: Any) -> np.ndarray:
         if not isinstance(v, (list, tuple)) or len(v) != 3:
             raise FieldError("expected an array as [dtype, shape, bytes]")
         dstr, shp, data = v
@@ -174,6 +200,14 @@ def array(dtype: str, shape: tuple[int, ...], nan_ok: bool = False) -> Kind:
         return np.zeros(tuple(0 if s == -1 else s for s in shape), dtype=dt)
 
     return Kind(f"array[{dt.str},{shape}]", to_wire, from_wire, default)
+
+
+SMALL_ARRAY = 64  # elements
+
+
+def _ints(shape: list) -> bool:
+    """Every entry a plain int (msgpack's True would compare equal to 1)."""
+    return all(type(n) is int for n in shape)
 
 
 def field(kind: Kind, doc: str = "") -> Any:

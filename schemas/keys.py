@@ -7,12 +7,14 @@ its message type, which is how recordings and ``fsd echo`` decode what they see.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 from schemas import messages as m
 from schemas.codec import Message
 
 ROOT = "fsd"
+KEY_CACHE = 4096  # concrete keys remembered by stream_for / is_latched
 
 
 @dataclass(frozen=True, slots=True)
@@ -97,12 +99,16 @@ STREAMS: tuple[Stream, ...] = tuple(v for v in list(globals().values()) if isins
 LATCHED: tuple[Stream, ...] = (RAW_OUSTER_META, ENU_REF, STATE, ESTIMATOR_FILTER, SLAM_MAP)
 
 
+@functools.lru_cache(maxsize=KEY_CACHE)
 def is_latched(key: str) -> bool:
     return any(s.matches(key) for s in LATCHED)
 
 
+@functools.lru_cache(maxsize=KEY_CACHE)
 def stream_for(key: str) -> Stream | None:
-    """The stream a concrete key belongs to, or None for a key outside the schema."""
+    """The stream a concrete key belongs to, or None for a key outside the schema. Cached: every decode asks,
+    and matching ~40 templates chunk by chunk cost up to 30 µs a message (the keys a car uses are a few dozen;
+    the cache's bound keeps a peer publishing random keys from growing it)."""
     for s in STREAMS:
         if s.matches(key):
             return s
