@@ -28,8 +28,9 @@ MISSIONS = ("acceleration", "skidpad", "autocross", "trackdrive")
 @dataclass(frozen=True, slots=True)
 class WatchdogParams:
     state_timeout_s: float = 0.1
-    heartbeat_timeout_s: float = 0.5
+    heartbeat_timeout_s: float = 3.0  # the services' health comes once a second: two beats missed
     pose_timeout_s: float = 0.5
+    path_timeout_s: float = 1.0  # DRIVING without a new planned path for this long: the planner is gone
     ready_min_s: float = 5.0  # rules: the go signal is accepted 5 s after READY at the earliest
 
 
@@ -44,6 +45,7 @@ class AutonomousSystem:
     _beats: dict[str, int] = field(default_factory=dict)
     _needs_pose: bool = False
     _last_pose: int | None = None
+    _last_path: int | None = None
 
     def _go(self, state: AsState, t: int, reason: str) -> AsState:
         self.state, self._since, self.reason = state, t, reason
@@ -65,7 +67,7 @@ class AutonomousSystem:
 
     def reset(self, t: int) -> AsState:
         self._beats.clear()
-        self._last_state = self._last_pose = None
+        self._last_state = self._last_pose = self._last_path = None
         self._needs_pose = False
         return self._go(AsState.OFF, t, "reset")
 
@@ -79,6 +81,9 @@ class AutonomousSystem:
 
     def on_pose(self, t: int) -> None:
         self._last_pose = t
+
+    def on_path(self, t: int) -> None:
+        self._last_path = t
 
     def require_pose(self, t: int) -> None:
         """From now on (the map frozen, trackdrive) a lost SLAM pose is an emergency."""
@@ -106,4 +111,7 @@ class AutonomousSystem:
                 self._trip(t, f"heartbeat of {service} lost")
         if self._needs_pose and (self._last_pose is None or t - self._last_pose > p.pose_timeout_s * NS):
             self._trip(t, "SLAM pose lost")
+        if (self.state is AsState.DRIVING and self._last_path is not None
+                and t - self._last_path > p.path_timeout_s * NS):
+            self._trip(t, "planned path stale")
         return self.state

@@ -40,6 +40,9 @@ class ControlSettings:
     # arm (OFF -> READY) only once the state has been fresh (within the watchdog's state_timeout_s) for this
     # long: a live stack's start-up (imports, first sweeps) delays states by more than the timeout at first
     arm_after_s: float = 0.0
+    # the services whose health (fsd/health/<service>, once a second) the watchdog wants: one silent for the
+    # watchdog's heartbeat_timeout_s is an emergency (the state, the SLAM pose and the path have their own)
+    heartbeats: tuple[str, ...] = ("gateway", "ins", "estimator", "lidar", "slam", "planner")
 
     def __post_init__(self) -> None:
         if self.mission not in MISSIONS:
@@ -67,6 +70,8 @@ class ControlCore(ServiceCore):
         self.on(keys.STATE, self._on_state)
         self.on(keys.SLAM_POSE, self._on_pose)
         self.on(keys.PLANNED_PATH, self._on_path)
+        self.on(keys.HEALTH, self._on_health)
+        self._now: int | None = None  # the last cycle's time: inputs without a time of this clock are dated by it
 
     def _on_state(self, key: str, msg: Message) -> Sequence[Output]:
         s = cast(m.VehicleState, msg)
@@ -86,11 +91,21 @@ class ControlCore(ServiceCore):
         p = cast(m.PlannedPath, msg)
         self.follower.set_path(p.xy, p.speed, p.closed)
         self.finishing = bool(p.finishing)
+        if self._now is not None:
+            self.system.on_path(self._now)
+        return ()
+
+    def _on_health(self, key: str, msg: Message) -> Sequence[Output]:
+        """A heartbeat, dated by the control's own clock (health stamps are the sender's wall clock)."""
+        h = cast(m.Health, msg)
+        if h.service in self.settings.heartbeats and self._now is not None:
+            self.system.on_heartbeat(h.service, self._now)
         return ()
 
     def tick(self, now_ns: int) -> list[Output]:
         """One control cycle at now_ns (the global time base): the commands and, on a change, the status."""
         sysm = self.system
+        self._now = now_ns
         pose = self.localiser.pose_at(now_ns)
         if pose is not None and sysm.state is AsState.OFF and self._settled(now_ns):
             sysm.arm(self.settings.mission, now_ns)

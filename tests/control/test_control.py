@@ -123,11 +123,12 @@ def test_control_core_ticks_the_dv_commands_and_the_status():
     core = ControlCore(ControlSettings(mission="autocross"))
     assert [k for k, _ in core.tick(0)][:4] == [keys.CAN_COMMAND.key("vehicle")] * 4  # no state: brakes held
     path_xy = np.stack([np.arange(0.0, 60.0), np.zeros(60)], 1)
-    core.handle(keys.PLANNED_PATH.key(), m.PlannedPath(header=Header(0), xy=path_xy, speed=np.full(60, 8.0),
-                                                        closed=False, crossings=0, finishing=False))
     states = []
-    for i in range(700):  # 7 s at 100 Hz: armed, READY 5 s, then DRIVING
+    for i in range(700):  # 7 s at 100 Hz: armed, READY 5 s, then DRIVING; a path every 100 ms as the planner's
         t = i * 10_000_000
+        if i % 10 == 0:
+            core.handle(keys.PLANNED_PATH.key(), m.PlannedPath(header=Header(t), xy=path_xy, speed=np.full(60, 8.0),
+                                                                closed=False, crossings=0, finishing=False))
         core.handle(keys.STATE.key(), _state(t, 0.05 * i))
         out = core.tick(t)
         states += [msg.state for k, msg in out if k == keys.AS_STATUS.key()]
@@ -169,3 +170,43 @@ def test_planner_core_plans_from_the_map_and_counts_the_timing_line():
     assert first.xy[0, 0] == 0.0 and first.xy[-1, 0] > 55.0 and np.max(np.abs(first.xy[:, 1])) < 1e-9
     assert first.speed[0] == 8.0 and first.speed[-1] == 0.0
     assert core.crossings == 1 and paths[-1].crossings == 1 and not paths[-1].finishing  # passed the start line
+
+
+@pytest.mark.parametrize("silent, reason, bound_s", [("planner_path", "planned path stale", 1.0),
+                                                      ("lidar", "heartbeat of lidar lost", 3.0)])
+def test_control_core_stops_the_car_when_a_service_goes_silent(silent, reason, bound_s):
+    """Driving on fresh states, then the planner's paths or the lidar's health stop: EMERGENCY within the
+    watchdog's bound of the last one (health dated by the control's own clock, as its stamps are the sender's
+    wall clock); a service not in `heartbeats` may stop without effect."""
+    from schemas import Header, keys
+    from schemas import messages as m
+    from services.control.core import ControlCore, ControlSettings
+
+    core = ControlCore(ControlSettings(mission="autocross"))
+    path_xy = np.stack([np.arange(0.0, 200.0), np.zeros(200)], 1)
+
+    def health(service: str) -> m.Health:
+        return m.Health(header=Header(1_800_000_000_000_000_000), service=service, pid=1, uptime_s=1.0)
+
+    last, tripped = None, None
+    for i in range(1500):  # 15 s at 100 Hz; the service goes silent at 8 s (DRIVING since ~5 s)
+        t = i * 10_000_000
+        talking = t < 8_000_000_000
+        core.handle(keys.STATE.key(), _state(t, 0.05 * i))
+        if i % 10 == 0 and (talking or silent != "planner_path"):
+            core.handle(keys.PLANNED_PATH.key(), m.PlannedPath(header=Header(t), xy=path_xy, speed=np.full(200, 5.0),
+                                                                closed=False, crossings=0, finishing=False))
+            last = t if silent == "planner_path" and talking else last
+        if i % 100 == 0:
+            for service in ("gateway", "estimator", "unlisted"):
+                core.handle(keys.HEALTH.key(service=service), health(service))
+            if talking or silent != "lidar":
+                core.handle(keys.HEALTH.key(service="lidar"), health("lidar"))
+                last = t if silent == "lidar" else last
+        for k, msg in core.tick(t):
+            if k == keys.AS_STATUS.key() and msg.state == AsState.EMERGENCY:
+                tripped = (t, msg.reason)
+        if tripped:
+            break
+    assert tripped is not None and tripped[1] == reason
+    assert bound_s <= (tripped[0] - last) / NS <= bound_s + 0.02  # inputs dated by the previous tick
