@@ -222,9 +222,15 @@ class FilterSnapshot(Message):
     accel: np.ndarray = field(array("<f8", (2,)), "specific force input held at stamp [m/s^2]")
 
 
+# header.frame of a map fixed for localisation (frozen after the loop closure, or given at start), and of the SLAM
+# poses localised on it (its frame: enu as the estimator had it while mapping); without it, a map being built
+FROZEN_MAP_FRAME = "enu/frozen"
+
+
 @dataclass(slots=True)
 class ConeMap(Message):
-    """A map of cones in enu: the SLAM map, or the true cone map of the simulator."""
+    """A map of cones in enu: the SLAM map, or the true cone map of the simulator (header.frame FROZEN_MAP_FRAME
+    once fixed)."""
 
     FRAME = "enu"
     ids: np.ndarray = field(array("<u4", (-1,)))
@@ -236,6 +242,9 @@ class ConeMap(Message):
 
 @dataclass(slots=True)
 class Pose2D(Message):
+    """SLAM's pose of the body origin in its map's frame; header.frame FROZEN_MAP_FRAME while it localises on a
+    frozen map (the estimator fuses only those: services/estimator/map_frame.py), else enu (mapping)."""
+
     FRAME = "enu"
     pose: np.ndarray = field(array("<f8", (3,)), "x, y [m], theta [rad]")
     cov: np.ndarray = field(array("<f8", (3, 3)))

@@ -34,18 +34,21 @@ from schemas import Message, keys
 from schemas.codec import Header
 from schemas.enums import StateFlags
 from schemas.messages import (
+    FROZEN_MAP_FRAME,
     EnuReference,
     FilterSnapshot,
     GnssFix,
     Heading,
     Imu,
+    LidarOdometry,
     OpticalVelocity,
+    Pose2D,
     SteeringAngle,
     VehicleState,
     WheelSpeeds,
 )
 from services.estimator.ekf_model import SensorMount
-from services.estimator.fusion import Estimate, FusionCore
+from services.estimator.fusion import Estimate, FusionCore, FusionError
 from services.estimator.measurements import INPUTS as MEASURED
 from services.estimator.measurements import Measurements, valid_r
 from services.estimator.reorder import Reorder
@@ -76,7 +79,8 @@ DEAD_RECKONING, GNSS_OUTLIER, WHEEL_SLIP, NOT_INITIALISED = (
 
 
 class EstimatorCore(ServiceCore):
-    """IMU, GNSS 1/2, heading, Correvit, wheels + steering -> fsd/state (VehicleState)."""
+    """IMU, GNSS 1/2, heading, Correvit, wheels + steering (+ kiss-icp's odometry and SLAM's pose when
+    settings.inputs says so) -> fsd/state (VehicleState)."""
 
     name = "estimator"
 
@@ -109,12 +113,17 @@ class EstimatorCore(ServiceCore):
         self.on(keys.ENU_REF, self._on_enu_ref)
         self.on(keys.STATE, self._on_own_state)
         self.on(keys.ESTIMATOR_FILTER, self._on_own_filter)
+        if st.inputs.lidar_odometry:  # unsubscribed when off: the run is today's to the bit
+            self.on(keys.LIDAR_ODOMETRY, self._on_lidar_odometry)
+        if st.inputs.slam_pose:
+            self.on(keys.SLAM_POSE, self._on_slam_pose)
         self._states_text = ",".join(self.fusion.state_names)
 
     def _reset(self) -> None:
         self.fusion = FusionCore(self.settings.fusion_config())
         self._order = Reorder(self._delay, self._history, self._future, self.counts)
-        self._measure = Measurements(self.settings, self.geometry, self.fusion.config.imu_name, self.counts)
+        self._measure = Measurements(self.settings, self.geometry, self.fusion.config.imu_name, self.counts,
+                                     self._state_at, self._gnss_lost)
         self._next_tick: int | None = None
         self._last_in: dict[str, int] = {}
         self._reject_run = 0
@@ -176,6 +185,39 @@ class EstimatorCore(ServiceCore):
     def _on_steering(self, key: str, m: Message) -> Sequence[Output]:
         assert isinstance(m, SteeringAngle)
         return self._arrive("steering", m.header.stamp, (m.angle,), (m.angle,))
+
+    def _on_lidar_odometry(self, key: str, m: Message) -> Sequence[Output]:
+        """kiss-icp's step from stamp_from to header.stamp: a velocity at the midpoint (measurements.py)."""
+        assert isinstance(m, LidarOdometry)
+        t0, t1 = m.stamp_from, m.header.stamp
+        v = (*m.delta.tolist(), *m.cov.ravel().tolist(), (t1 - t0) / NS)
+        return self._arrive("lidar_odometry", (t0 + t1) // 2, v, v)
+
+    def _on_slam_pose(self, key: str, m: Message) -> Sequence[Output]:
+        """SLAM's pose: only on a frozen map (header.frame), fused while GNSS is lost (map_frame.py)."""
+        assert isinstance(m, Pose2D)
+        if m.header.frame != FROZEN_MAP_FRAME:
+            self.counts["slam_pose_mapping"] += 1  # not an error: SLAM is still making its map
+            return ()
+        v = (*m.pose.tolist(), *m.cov.ravel().tolist())
+        return self._arrive("slam_pose", m.header.stamp, v, v)
+
+    def _state_at(self, stamp: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """The filter's (x, P) at a released stamp (None before initialisation or before its history)."""
+        f = self.fusion
+        if not f.initialised:
+            return None
+        try:
+            est = f.state_at(stamp)
+        except FusionError:
+            return None
+        return est.x, est.P
+
+    def _gnss_lost(self, stamp: int) -> bool:
+        """No GNSS fix fused within dead_reckoning_s before `stamp` (the DEAD_RECKONING flag's rule)."""
+        fused = self.fusion.last_fused()
+        newest = max(fused.get("gnss1", -1), fused.get("gnss2", -1))
+        return newest < 0 or stamp - newest > self._dr_ns
 
     def _on_own_state(self, key: str, m: Message) -> Sequence[Output]:
         """The latched last state of this estimator's previous process: kept for a warm restart (module doc)."""

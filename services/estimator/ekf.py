@@ -168,8 +168,9 @@ class Ekf:
         """(residual y = z - h(x), H), y wrapped for angular kinds."""
         z_hat, h = measure(kind, self.x, mount)
         y = z - z_hat
-        if kind in ANGULAR:
-            y[0] = wrap(y[0])
+        i = ANGULAR.get(kind)
+        if i is not None:
+            y[i] = wrap(y[i])
         return y, h
 
     def update(

@@ -330,18 +330,40 @@ def h_yaw_rate(x: np.ndarray, m: SensorMount) -> tuple[np.ndarray, np.ndarray]:
     return np.array([z]), jac
 
 
+def h_lidar_odometry(x: np.ndarray, m: SensorMount) -> tuple[np.ndarray, np.ndarray]:
+    """kiss-icp's relative pose over one scan interval as the mean body velocity at the IMU and the yaw rate
+    (v_x, v_y, r) at the interval's midpoint (measurements.lidar_velocity converts the pose; the scans are in
+    body, origin at the IMU): linear."""
+    jac = np.zeros((3, len(x)))
+    jac[0, VX] = jac[1, VY] = jac[2, YR] = 1.0
+    return np.array([x[VX], x[VY], x[YR]]), jac
+
+
+def h_pose(x: np.ndarray, m: SensorMount) -> tuple[np.ndarray, np.ndarray]:
+    """A pose of the body origin in enu (p_x, p_y, theta): SLAM's, carried from its map into enu
+    (services/estimator/map_frame.py); theta wrapped, the residual must be wrapped too. No GNSS bias: the map is
+    not seen through the receiver."""
+    jac = np.zeros((3, len(x)))
+    jac[0, PX] = jac[1, PY] = jac[2, TH] = 1.0
+    return np.array([x[PX], x[PY], wrap(x[TH])]), jac
+
+
 MEASUREMENTS: dict[str, MeasFn] = {
     "gnss": h_gnss,
     "heading": h_heading,
     "correvit": h_correvit,
     "wheel": h_wheel,
     "yaw_rate": h_yaw_rate,
+    "lidar_odometry": h_lidar_odometry,
+    "slam_pose": h_pose,
 }
 # The one tie-break table of events and inputs sharing a stamp: the process input first, heading before GNSS
 # (initialisation), Correvit and steering (an input, not a measurement) before the wheels.
-RANK: dict[str, int] = {"imu": 0, "heading": 1, "gnss": 2, "correvit": 3, "steering": 4, "wheel": 5, "yaw_rate": 6}
-MEAS_DIM: dict[str, int] = {"gnss": 2, "heading": 1, "correvit": 2, "wheel": 1, "yaw_rate": 1}
-ANGULAR: frozenset[str] = frozenset({"heading"})
+RANK: dict[str, int] = {"imu": 0, "heading": 1, "gnss": 2, "correvit": 3, "steering": 4, "wheel": 5, "yaw_rate": 6,
+                        "lidar_odometry": 7, "slam_pose": 8}
+MEAS_DIM: dict[str, int] = {"gnss": 2, "heading": 1, "correvit": 2, "wheel": 1, "yaw_rate": 1, "lidar_odometry": 3,
+                            "slam_pose": 3}
+ANGULAR: dict[str, int] = {"heading": 0, "slam_pose": 2}  # kind -> the index of its angle (wrapped residual)
 
 
 def measure(kind: str, x: np.ndarray, mount: SensorMount) -> tuple[np.ndarray, np.ndarray]:

@@ -8,6 +8,10 @@ stamp are ordered by their kind's place in ekf_model.RANK, the one tie-break tab
 
 Wheel speeds are fused with the steering angle (front wheels) and only when they agree with the newest Correvit
 velocity (carried to the wheel with the gyro yaw rate) within the slip threshold.
+
+The optional inputs (EstimatorSettings.inputs): kiss-icp's relative pose between consecutive scans as the mean
+body velocity and yaw rate over the interval, at its midpoint (lidar_velocity); SLAM's pose on its frozen map,
+carried into enu and fused only while GNSS is lost (map_frame.py says why: nothing counted twice).
 """
 
 from __future__ import annotations
@@ -18,17 +22,40 @@ from collections.abc import Callable
 import numpy as np
 
 from services.estimator.ekf_model import SensorMount
+from services.estimator.map_frame import MapFrame
 from services.estimator.settings import EstimatorSettings, Geometry
 from services.runtime.stats import Counts
 
 NS = 1_000_000_000
 # input name -> its kind (ekf_model.RANK orders both at one stamp)
 KIND = {"imu": "imu", "heading": "heading", "gnss1": "gnss", "gnss2": "gnss", "correvit": "correvit",
-        "steering": "steering", "wheels": "wheel"}
+        "steering": "steering", "wheels": "wheel", "lidar_odometry": "lidar_odometry", "slam_pose": "slam_pose"}
 INPUTS = tuple(KIND)
 WHEEL_NAMES = ("wheel_fl", "wheel_fr", "wheel_rl", "wheel_rr")
 # emit(input name, kind, stamp, z, R, mount, R as the event log gives it): one measurement for the filter
 Emit = Callable[[str, str, int, tuple, "np.ndarray | None", SensorMount, object], None]
+# the filter as the SLAM pose's mapping needs it: (x, P) at a stamp (None: none there), and whether GNSS was lost
+StateAt = Callable[[int], "tuple[np.ndarray, np.ndarray] | None"]
+GnssLost = Callable[[int], bool]
+
+
+def lidar_velocity(delta: tuple[float, float, float], cov: np.ndarray, dt: float) -> tuple[tuple, np.ndarray]:
+    """kiss-icp's relative pose (dx, dy in body at the interval's start, dtheta) over dt -> the mean body velocity
+    and yaw rate (v_x, v_y, r) with its covariance (first order). For a constant body velocity v and yaw rate r
+    the displacement is dt sinc(phi / 2) R(phi / 2) v, phi = r dt: v = R(-phi / 2) d / (dt sinc(phi / 2))."""
+    dx, dy, phi = delta
+    h = 0.5 * phi
+    sinc = math.sin(h) / h if abs(h) > 1e-9 else 1.0
+    k = 1.0 / (dt * sinc)
+    c, s = math.cos(h), math.sin(h)
+    vx, vy = k * (c * dx + s * dy), k * (-s * dx + c * dy)
+    # dv/dphi: the rotation's -1/2 J v, and the sinc's -(d sinc / dphi) / sinc v (J = [[0, -1], [1, 0]])
+    dsinc = 0.5 * (math.cos(h) - sinc) / h if abs(h) > 1e-9 else 0.0
+    g = -dsinc / sinc
+    jac = np.array([[k * c, k * s, 0.5 * vy + g * vx],
+                    [-k * s, k * c, -0.5 * vx + g * vy],
+                    [0.0, 0.0, 1.0 / dt]])
+    return (vx, vy, phi / dt), jac @ cov @ jac.T
 
 
 class _Interval:
@@ -51,7 +78,8 @@ class _Interval:
 class Measurements:
     """Released inputs (name, stamp, values, in measurement-time order) -> measurements, through `emit`."""
 
-    def __init__(self, settings: EstimatorSettings, geometry: Geometry, imu_name: str, counts: Counts) -> None:
+    def __init__(self, settings: EstimatorSettings, geometry: Geometry, imu_name: str, counts: Counts,
+                 state_at: StateAt | None = None, gnss_lost: GnssLost | None = None) -> None:
         st, g = settings, geometry
         self.settings, self.geometry, self.counts = st, g, counts
         self._correvit_timeout = round(st.timeouts_s.get("correvit", 1.0) * NS)
@@ -71,6 +99,13 @@ class Measurements:
         self.wheel_slip = False
         self._wheel_interval = _Interval(0.01)  # the wheel message interval (for the slip's R)
         self._correvit_interval = _Interval(1.0 / 250.0)
+        self._lidar_mount = SensorMount("lidar_odometry")
+        self._lidar_floor = np.diag([st.lidar_odometry_std_floor_m**2] * 2 + [st.lidar_odometry_std_floor_rad**2])
+        self._slam_mount = SensorMount("slam_pose")
+        self._slam_floor = np.diag([st.slam_pose_std_floor_m**2] * 2 + [st.slam_pose_std_floor_rad**2])
+        self._slam_interval = _Interval(0.1)
+        self.map_frame = MapFrame(st.slam_frame_tau_s, st.slam_frame_min_s)
+        self._state_at, self._gnss_lost = state_at, gnss_lost
 
     def map(self, name: str, stamp: int, v: tuple, emit: Emit) -> None:
         """The measurements of one released input (values as the core's handlers extract them)."""
@@ -93,6 +128,46 @@ class Measurements:
             self.steer = v[0]
         elif name == "wheels":
             self._wheels(stamp, v, emit)
+        elif name == "lidar_odometry":
+            self._lidar(stamp, v, emit)
+        elif name == "slam_pose":
+            self._slam(stamp, v, emit)
+
+    def _lidar(self, stamp: int, v: tuple, emit: Emit) -> None:
+        """v: dx, dy, dtheta, the 9 entries of their covariance, the interval [s]; stamp: its midpoint."""
+        st = self.settings
+        dt = v[12]
+        if not 0.0 < dt <= st.lidar_odometry_max_interval_s:
+            self._reject("lidar_odometry.interval")
+            return
+        cov = st.lidar_odometry_cov_scale * np.array(v[3:12]).reshape(3, 3) + self._lidar_floor
+        z, r = lidar_velocity(v[:3], 0.5 * (cov + cov.T), dt)
+        emit("lidar_odometry", "lidar_odometry", stamp, z, r, self._lidar_mount, None)
+
+    def _slam(self, stamp: int, v: tuple, emit: Emit) -> None:
+        """v: x, y, theta on the frozen map, the 9 entries of their covariance. While GNSS is fused the pair (pose,
+        the estimator's state) teaches the map -> enu transform; while it is lost the pose is fused through it
+        (map_frame.py)."""
+        if self._state_at is None or self._gnss_lost is None:
+            return
+        interval = self._slam_interval.see(stamp)
+        pose, cov = np.array(v[:3]), np.array(v[3:12]).reshape(3, 3)
+        if not self._gnss_lost(stamp):
+            state = self._state_at(stamp)
+            if state is not None:
+                self.map_frame.learn(stamp, pose, state[0], state[1])
+            return
+        if not self.map_frame.ready:
+            self._reject("slam_pose.no_frame")
+            return
+        z, r = self.map_frame.to_enu(pose, cov + self._slam_floor)
+        r *= 1.0 + 2.0 * self.settings.slam_pose_tau_s / interval
+        emit("slam_pose", "slam_pose", stamp, z, r, self._slam_mount, None)
+
+    def _reject(self, reason: str) -> None:
+        """As ServiceCore.reject (the core's counts)."""
+        self.counts[f"rejected.{reason}"] += 1
+        self.counts["rejected"] += 1
 
     def _correvit_r(self, stamp: int, v: tuple) -> np.ndarray:
         """Speed error along the velocity, angle error across it (white plus the systematic scale and mounting
@@ -164,5 +239,7 @@ def valid_r(r: np.ndarray) -> bool:
     """A finite R with a positive diagonal (a config floor of 0 or an infinite receiver std gives neither)."""
     if r.shape[0] == 1:
         return 0.0 < r[0, 0] < math.inf
+    if r.shape[0] > 2:
+        return bool(np.isfinite(r).all() and (np.diagonal(r) > 0.0).all())
     r00, r11 = r[0, 0], r[1, 1]
     return 0.0 < r00 < math.inf and 0.0 < r11 < math.inf and math.isfinite(r[0, 1])

@@ -28,6 +28,16 @@ class Geometry:
 
 
 @dataclass(frozen=True)
+class Inputs:
+    """The optional inputs, one flag each ([services.estimator.inputs]; `--set services.estimator.inputs.NAME=
+    false` is the A/B): kiss-icp's odometry (fsd/perception/lidar/odometry) and SLAM's pose on its frozen map
+    (fsd/slam/pose). Off by default: docs/benchmarks.md has the figures that decided it."""
+
+    lidar_odometry: bool = False
+    slam_pose: bool = False
+
+
+@dataclass(frozen=True)
 class EstimatorSettings:
     """Everything tunable ([services.estimator], noise from [services.estimator.noise.*]); SI, angles rad."""
 
@@ -75,6 +85,21 @@ class EstimatorSettings:
     wheel_slip_tau_s: float = 0.25
     wheel_slip_abs_mps: float = 0.3  # a wheel off the Correvit by more than abs + rel * speed is slipping
     wheel_slip_rel: float = 0.03
+    inputs: Inputs = field(default_factory=Inputs)
+    # kiss-icp's relative pose between consecutive scans, fused as the mean body velocity and yaw rate over the
+    # interval at its midpoint (measurements.lidar_velocity); R from the message's covariance (the lidar's own
+    # model, services/lidar/odometry.py) times the scale, plus the floors (per scan)
+    lidar_odometry_cov_scale: float = 1.0
+    lidar_odometry_std_floor_m: float = 0.005
+    lidar_odometry_std_floor_rad: float = 0.0005
+    lidar_odometry_max_interval_s: float = 0.25  # a longer step (scans lost) is no velocity: rejected `.interval`
+    # SLAM's pose on a frozen map, fused while GNSS is lost only, through the map -> enu transform learnt while it
+    # was not (services/estimator/map_frame.py, which says why)
+    slam_pose_std_floor_m: float = 0.03  # the map's own error (cone positions), on top of the pose's covariance
+    slam_pose_std_floor_rad: float = math.radians(0.2)
+    slam_pose_tau_s: float = 0.5  # the localiser's memory: R of each pose scaled by 1 + 2 tau / interval
+    slam_frame_tau_s: float = 30.0  # the map -> enu transform: a running mean over this long while GNSS is fused
+    slam_frame_min_s: float = 2.0  # GNSS-aided SLAM poses it needs before one is fused
     # health
     timeouts_s: dict[str, float] = field(default_factory=lambda: {
         "imu": 0.02, "gnss1": 0.5, "gnss2": 0.5, "heading": 0.5, "correvit": 0.05, "wheels": 0.05})

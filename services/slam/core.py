@@ -21,8 +21,9 @@ the loop closes and keeps the map in enu, the frame the estimator fuses the SLAM
 Modes: mapping (iSAM2 graph, `Mapper`) until the first loop closure plus a margin, then the map is frozen and
 the core localises against it (`Localiser`); with a map given at start (skidpad, acceleration) it localises
 from the first scan. Outputs: fsd/slam/pose (Pose2D, every scan, in the map frame; in mapping mode that is
-enu as the estimator has it) and fsd/slam/map (ConeMap, every `map_publish_every` scans and at the freeze;
-header.frame FROZEN_FRAME once the map is fixed: frozen or given at start).
+enu as the estimator has it; header.frame FROZEN_FRAME while localising on a fixed map) and fsd/slam/map (ConeMap,
+every `map_publish_every` scans and at the freeze; header.frame FROZEN_FRAME once the map is fixed: frozen or
+given at start).
 
 Restart: fsd/slam/map is latched (services/runtime/latch.py) and an input of SLAM itself, so a restarted SLAM gets
 the last map its previous process published (from any node that holds a copy) before any scan, and carries on
@@ -53,7 +54,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from schemas import Header, Message, keys
-from schemas.messages import ConeMap, Cones, Pose2D, VehicleState
+from schemas.messages import FROZEN_MAP_FRAME, ConeMap, Cones, Pose2D, VehicleState
 from services.common.posebuffer import PoseBuffer
 from services.runtime.align import AlignParams, Batch, StampAligner
 from services.runtime.core import Output, ServiceCore
@@ -63,8 +64,9 @@ from services.slam.localisation import Localiser
 from services.slam.mapping import N_COLOURS, Mapper, Scan
 
 MIN_RANGE_M = 0.3
-# header.frame of a frozen map (localisation mode): a restarted SLAM localises against it instead of mapping on
-FROZEN_FRAME = "enu/frozen"
+# header.frame of a frozen map (localisation mode) and of the poses on it: a restarted SLAM localises against such
+# a map instead of mapping on; the estimator fuses only such poses
+FROZEN_FRAME = FROZEN_MAP_FRAME
 
 
 def odometry_noise(cfg: SlamConfig, delta: np.ndarray, dt_s: float, state_cov: np.ndarray) -> np.ndarray:
@@ -230,7 +232,7 @@ class SlamCore(ServiceCore):
             self._first(scan, state_pose, state_cov, odom.pose)
         else:
             self._next(scan, state_pose, state_cov, odom.pose, out)
-        hdr = Header(scan.stamp)
+        hdr = self._map_header(scan.stamp)
         out.append((keys.SLAM_POSE.key(), Pose2D(header=hdr, pose=self.pose.copy(), cov=self.pose_cov.copy())))
         if self.scans % self.cfg.map_publish_every == 0 and not any(k == keys.SLAM_MAP.key() for k, _ in out):
             out.append((keys.SLAM_MAP.key(), self._map_msg(scan.stamp)))

@@ -10,6 +10,7 @@ import pytest
 from services.common.angles import wrap
 from services.estimator.ekf import Ekf, GatingConfig
 from services.estimator.ekf_model import (
+    ANGULAR,
     MEASUREMENTS,
     TH,
     InitialSigmas,
@@ -32,6 +33,8 @@ MOUNTS = {
     "correvit": SensorMount("cv", (1.2, -0.1), angle=0.04),
     "wheel": SensorMount("fl", (0.9, 0.6), angle=0.2, radius=0.23),
     "yaw_rate": SensorMount("imu"),
+    "lidar_odometry": SensorMount("lidar_odometry"),
+    "slam_pose": SensorMount("slam_pose"),
 }
 
 
@@ -105,7 +108,7 @@ def test_measurement_jacobians(kind: str, dim: int) -> None:
     mount = MOUNTS[kind]
     for x in random_states(dim):
         _, h = measure(kind, x, mount)
-        ang = (0,) if kind == "heading" else ()
+        ang = (ANGULAR[kind],) if kind in ANGULAR else ()
         num = numeric_jacobian(lambda s: measure(kind, s, mount)[0], x, angular_rows=ang)
         np.testing.assert_allclose(h, num, atol=1e-7)
 
