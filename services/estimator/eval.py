@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from schemas import SchemaError, keys
+from schemas import SchemaError, decode, keys
 from schemas.codec import decode_as
 from schemas.enums import StateFlags
 from schemas.messages import EnuReference, VehicleState
@@ -43,6 +43,10 @@ INPUT_KEYS = {
     "imu": keys.IMU, "gnss": keys.GNSS_FIX, "heading": keys.HEADING, "correvit": keys.CORREVIT,
     "wheels": keys.WHEELS, "steering": keys.STEERING, "enu_ref": keys.ENU_REF, "ins": keys.INS,
 }
+
+
+# the estimator's optional inputs (settings.Inputs): decoded by run_core when the core reads them
+OPTIONAL_KEYS = (keys.LIDAR_ODOMETRY, keys.SLAM_POSE)
 
 
 class EvalError(ValueError):
@@ -209,6 +213,11 @@ def run_core(core: EstimatorCore, records: list[Record], cache: dict[int, object
     out: list = []
     for r in harness.ordered_inputs(core, records):
         m = cache.get(id(r))
+        if m is None and any(s.matches(r.key) for s in OPTIONAL_KEYS):  # not read by decode_records
+            try:
+                m = cache[id(r)] = decode(r.key, r.payload)
+            except SchemaError:
+                m = None
         if m is None:
             continue  # undecodable
         out.extend(msg for key, msg in core.handle(r.key, m) if key == STATE_KEY)

@@ -20,8 +20,9 @@ from services.common.record import Record
 from services.estimator.core import STATE_KEY, EstimatorCore
 from services.estimator.map_frame import MapFrame
 from services.estimator.measurements import lidar_velocity
+from services.estimator.service import build_core, settings_from_config
 from services.estimator.settings import Inputs
-from services.runtime import harness
+from services.runtime import carconfig, harness
 
 LIDAR_NS = 100_000_000  # 10 Hz scans
 OUTAGE = (6.0, 16.0)
@@ -190,3 +191,11 @@ def test_slam_pose_only_while_gnss_is_lost(drive) -> None:
     # outside the outage the state is today's (the poses only taught the transform)
     before = t1 < OUTAGE[0]
     np.testing.assert_allclose(np.array([m.x for m in s1[before]]), np.array([m.x for m in s0[t0 < OUTAGE[0]]]))
+
+
+def test_flags_from_the_car_config() -> None:
+    assert settings_from_config(carconfig.load()).inputs == Inputs()  # deploy/car.toml: both off
+    config = carconfig.load(overrides={"services.estimator.inputs.lidar_odometry": True})
+    assert settings_from_config(config).inputs == Inputs(lidar_odometry=True)
+    core = build_core(config)
+    assert core.handler_for(keys.LIDAR_ODOMETRY.key()) is not None and core.handler_for(keys.SLAM_POSE.key()) is None
