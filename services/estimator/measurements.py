@@ -104,7 +104,7 @@ class Measurements:
         self._slam_mount = SensorMount("slam_pose")
         self._slam_floor = np.diag([st.slam_pose_std_floor_m**2] * 2 + [st.slam_pose_std_floor_rad**2])
         self._slam_interval = _Interval(0.1)
-        self.map_frame = MapFrame(st.slam_frame_tau_s, st.slam_frame_min_s)
+        self.map_frame = MapFrame(st.slam_frame_tau_s, st.slam_offset_tau_s, st.slam_frame_min_s)
         self._state_at, self._gnss_lost = state_at, gnss_lost
 
     def map(self, name: str, stamp: int, v: tuple, emit: Emit) -> None:
@@ -152,16 +152,18 @@ class Measurements:
             return
         interval = self._slam_interval.see(stamp)
         pose, cov = np.array(v[:3]), np.array(v[3:12]).reshape(3, 3)
-        if not self._gnss_lost(stamp):
-            state = self._state_at(stamp)
-            if state is not None:
-                self.map_frame.learn(stamp, pose, state[0], state[1])
+        state = self._state_at(stamp)
+        if state is None:
             return
-        if not self.map_frame.ready:
+        frame = self.map_frame
+        if not self._gnss_lost(stamp):
+            frame.learn(stamp, pose, state[0], state[1])
+            return
+        if not frame.ready:
             self._reject("slam_pose.no_frame")
             return
-        z, r = self.map_frame.to_enu(pose, cov + self._slam_floor)
-        r *= 1.0 + 2.0 * self.settings.slam_pose_tau_s / interval
+        z, r = frame.to_enu(pose, cov + self._slam_floor)
+        r = r * (1.0 + 2.0 * self.settings.slam_pose_tau_s / interval) + frame.common_r(state[1][:3, :3])
         emit("slam_pose", "slam_pose", stamp, z, r, self._slam_mount, None)
 
     def _reject(self, reason: str) -> None:

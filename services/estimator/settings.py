@@ -98,7 +98,8 @@ class EstimatorSettings:
     slam_pose_std_floor_m: float = 0.03  # the map's own error (cone positions), on top of the pose's covariance
     slam_pose_std_floor_rad: float = math.radians(0.2)
     slam_pose_tau_s: float = 0.5  # the localiser's memory: R of each pose scaled by 1 + 2 tau / interval
-    slam_frame_tau_s: float = 30.0  # the map -> enu transform: a running mean over this long while GNSS is fused
+    slam_frame_tau_s: float = 30.0  # the map -> enu rotation: a running mean over this long while GNSS is fused
+    slam_offset_tau_s: float = 1.0  # and its translation (the estimate follows the receiver's wandering error)
     slam_frame_min_s: float = 2.0  # GNSS-aided SLAM poses it needs before one is fused
     # health
     timeouts_s: dict[str, float] = field(default_factory=lambda: {

@@ -68,7 +68,7 @@ def test_relative_pose_to_velocity(r: float) -> None:
 def test_map_frame_recovers_the_transform() -> None:
     delta, t = 0.05, np.array([3.0, -2.0])
     rot = np.array([[math.cos(delta), -math.sin(delta)], [math.sin(delta), math.cos(delta)]])
-    frame = MapFrame(tau_s=30.0, min_s=2.0)
+    frame = MapFrame(tau_s=30.0, offset_tau_s=1.0, min_s=2.0)
     p = np.diag([1e-4, 1e-4, 1e-6] + [0.0] * 6)
     for k in range(40):
         pose = np.array([10.0 * math.cos(0.1 * k), 8.0 * math.sin(0.1 * k), 0.1 * k + 0.3])
@@ -81,7 +81,14 @@ def test_map_frame_recovers_the_transform() -> None:
     z, r = frame.to_enu(np.array([1.0, 2.0, 0.0]), np.diag([1e-4, 4e-4, 1e-6]))
     np.testing.assert_allclose(z[:2], rot @ [1.0, 2.0] + t, atol=1e-9)
     assert math.isclose(z[2], delta)
-    assert math.isclose(r[0, 0] + r[1, 1], 5e-4 + 2e-4)  # SLAM's turned (trace kept) + the estimator's P then
+    assert math.isclose(r[0, 0] + r[1, 1], 5e-4)  # SLAM's covariance turned (trace kept)
+    # the transform's error (the estimator's P at the last pair) is one error: R grows so that an update cannot
+    # bring the pose covariance below it
+    for grown in (1.5, 4.0):
+        prior = grown * p[:3, :3]
+        post = np.linalg.inv(np.linalg.inv(prior) + np.linalg.inv(frame.common_r(prior)))
+        np.testing.assert_allclose(post, p[:3, :3], rtol=1e-6)
+    assert frame.common_r(p[:3, :3])[0, 0] > 1e6  # not above p0: nothing to learn
 
 
 # ---------------------------------------------------------------- the core on a synthetic drive
