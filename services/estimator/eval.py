@@ -45,8 +45,9 @@ INPUT_KEYS = {
 }
 
 
-# the estimator's optional inputs (settings.Inputs): decoded by run_core when the core reads them
-OPTIONAL_KEYS = (keys.LIDAR_ODOMETRY, keys.SLAM_POSE)
+# the estimator's optional inputs (settings.Inputs): decoded by run_core, and counted, when the core reads them
+OPTIONAL_INPUTS = {"lidar_odometry": keys.LIDAR_ODOMETRY, "slam_pose": keys.SLAM_POSE}
+OPTIONAL_KEYS = tuple(OPTIONAL_INPUTS.values())
 
 
 class EvalError(ValueError):
@@ -312,6 +313,8 @@ def _message_counts(msgs: dict[str, list], core: EstimatorCore | None) -> dict:
     if core is None:
         return counts
     for name in INPUTS:
+        if name in OPTIONAL_INPUTS and not core.counts.get(f"in.{name}"):
+            continue  # off (not subscribed): the report stays today's
         row = counts.setdefault(name, {})
         row["seen_by_core"] = int(core.counts.get(f"in.{name}", 0))
         prefix = f"rejected.{name}."
