@@ -113,8 +113,10 @@ def _lidar_records(drive, rng, every_ns: int = LIDAR_NS, std_m: float = 0.01, st
     return out
 
 
-def _slam_records(drive, rng, offset=(0.4, -0.3, 0.01), std_m: float = 0.02, frozen_from_s: float = 2.0) -> list:
-    """SLAM's poses at 10 Hz in a map frame off enu by `offset` (dx, dy, dtheta), frozen from frozen_from_s."""
+def _slam_records(drive, rng, offset=(0.4, -0.3, 0.01), std_m: float = 0.02, frozen_from_s: float = 2.0,
+                  outlier_at: float = 11.0) -> list:
+    """SLAM's poses at 10 Hz in a map frame off enu by `offset` (dx, dy, dtheta), frozen from frozen_from_s; the
+    one at outlier_at 2 m off (a wrong association)."""
     out = []
     dx, dy, dth = offset
     c, s = math.cos(-dth), math.sin(-dth)
@@ -122,6 +124,8 @@ def _slam_records(drive, rng, offset=(0.4, -0.3, 0.01), std_m: float = 0.02, fro
         p = drive.truth_at(b)
         x, y = p[0] - dx, p[1] - dy
         pose = np.array([c * x - s * y, s * x + c * y, wrap(p[2] - dth)]) + rng.normal(0, [std_m, std_m, 1e-3])
+        if abs((b - T0_NS) / NS - outlier_at) < 0.05:
+            pose[0] += 2.0
         frame = FROZEN_MAP_FRAME if (b - T0_NS) / NS >= frozen_from_s else ""
         out.append(_rec(keys.SLAM_POSE.key(), Pose2D(header=Header(b, frame=frame), pose=pose,
                                                     cov=np.diag([std_m**2, std_m**2, 1e-6])), b))
@@ -193,7 +197,7 @@ def test_slam_pose_only_while_gnss_is_lost(drive) -> None:
     c = core.fusion.counters()["slam_pose"]
     fused = c["accepted"] + c["gated"] + c.get("readmitted", 0)
     assert 90 <= fused <= 100, c  # the 10 s outage's poses (GNSS lost from 0.5 s after its last fix)
-    assert c["gated"] <= 2, c
+    assert c["gated"] == 1, c  # the 2 m outlier
     assert core.counts["slam_pose_mapping"] == 19  # before the freeze: never fused
     # outside the outage the state is today's (the poses only taught the transform)
     before = t1 < OUTAGE[0]
