@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from schemas import Header, keys
-from schemas.messages import Cones, VehicleState
+from schemas import Header, decode, encode, keys
+from schemas.messages import FROZEN_MAP_FRAME, Cones, VehicleState
 from services.slam.association import associate, mahalanobis2, match_to_map, predicted_measurements
 from services.slam.config import SlamConfig, SlamError
 from services.slam.core import SlamCore, odometry_noise
@@ -221,3 +221,14 @@ def test_one_blas_thread_restores_the_thread_count():
         assert all(get() == 1 for _, get in controls)
         np.linalg.cholesky(np.eye(50) * 2.0)
     assert [get() for _, get in controls] == before
+
+
+def test_pose_frame_says_whether_it_is_on_a_frozen_map():
+    """The estimator fuses SLAM's pose only on a fixed map (services/estimator/map_frame.py): the frame says so."""
+    lm, col = _patch(20)
+    for core, frame in ((SlamCore(), "enu"), (SlamCore(cone_map=truth_map(lm, col)), FROZEN_MAP_FRAME)):
+        core.handle(keys.STATE.key(), _state(0, x=0.0, vx=10.0))
+        core.handle(keys.CONES.key(), _cones(150_000_000, [[5.0, 1.0], [6.0, -1.5]]))
+        out = core.handle(keys.STATE.key(), _state(200_000_000, x=2.0, vx=10.0))
+        pose = decode(keys.SLAM_POSE.key(), encode(out[0][1], keys.SLAM_POSE.key()))
+        assert pose.header.frame == frame
