@@ -3,7 +3,7 @@ trackdrive with the LiDAR, GNSS and Correvit out from 6 to 12 s (RTK on both sid
 not lost in the receiver's error), completed offline once (gateway, ins, estimator, lidar: the lidar's deskew
 from that estimator's states), then the estimator re-run with services.estimator.inputs.lidar_odometry on: the
 max position error in the outage is lower than without (IMU + wheels). Longer runs and the SLAM pose:
-tests/estimator/lidar_fusion.py, docs/benchmarks.md. Slow (~60 s on 2 cores: the simulated LiDAR and kiss-icp).
+tests/estimator/lidar_fusion.py, docs/benchmarks.md. Slow (27 s on 2 cores: the simulated LiDAR and kiss-icp).
 """
 
 from __future__ import annotations
