@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from schemas import SchemaError, keys
+from schemas import SchemaError, decode, keys
 from schemas.codec import decode_as
 from schemas.enums import StateFlags
 from schemas.messages import EnuReference, VehicleState
@@ -43,6 +43,11 @@ INPUT_KEYS = {
     "imu": keys.IMU, "gnss": keys.GNSS_FIX, "heading": keys.HEADING, "correvit": keys.CORREVIT,
     "wheels": keys.WHEELS, "steering": keys.STEERING, "enu_ref": keys.ENU_REF, "ins": keys.INS,
 }
+
+
+# the estimator's optional inputs (settings.Inputs): decoded by run_core, and counted, when the core reads them
+OPTIONAL_INPUTS = {"lidar_odometry": keys.LIDAR_ODOMETRY, "slam_pose": keys.SLAM_POSE}
+OPTIONAL_KEYS = tuple(OPTIONAL_INPUTS.values())
 
 
 class EvalError(ValueError):
@@ -209,6 +214,11 @@ def run_core(core: EstimatorCore, records: list[Record], cache: dict[int, object
     out: list = []
     for r in harness.ordered_inputs(core, records):
         m = cache.get(id(r))
+        if m is None and any(s.matches(r.key) for s in OPTIONAL_KEYS):  # not read by decode_records
+            try:
+                m = cache[id(r)] = decode(r.key, r.payload)
+            except SchemaError:
+                m = None
         if m is None:
             continue  # undecodable
         out.extend(msg for key, msg in core.handle(r.key, m) if key == STATE_KEY)
@@ -303,6 +313,8 @@ def _message_counts(msgs: dict[str, list], core: EstimatorCore | None) -> dict:
     if core is None:
         return counts
     for name in INPUTS:
+        if name in OPTIONAL_INPUTS and not core.counts.get(f"in.{name}"):
+            continue  # off (not subscribed): the report stays today's
         row = counts.setdefault(name, {})
         row["seen_by_core"] = int(core.counts.get(f"in.{name}", 0))
         prefix = f"rejected.{name}."
