@@ -19,7 +19,7 @@ class FollowerParams:
     wheelbase: float = 1.53  # [m] (the car's, config [services.control])
     cog_to_rear: float = 1.26  # [m] from the body origin (the state's point, the IMU) back to the rear axle
     lookahead_min: float = 2.0  # [m]
-    lookahead_time: float = 0.15  # [s] look-ahead per m/s
+    lookahead_time: float = 0.10  # [s] look-ahead per m/s (0.15: xte 0.24-0.27 m, the car cut the corners)
     lookahead_max: float = 9.0
     speed_gain: float = 2.0  # [1/s]
     preview_s: float = 0.2  # profile read this far ahead

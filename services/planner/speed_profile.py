@@ -19,7 +19,13 @@ class SpeedLimits:
     v_max: float = 20.0  # [m/s]
 
 
-def curvature(xy: np.ndarray, closed: bool, stride: int = 2) -> np.ndarray:
+# the curvature's chord for the speed cap, in path points (the planner's paths are resampled at 1 m): over +-2 m
+# the midline's jitter from cone pairs read as curvature and capped the speed (peak lateral acceleration 11.9
+# m/s^2 against the product's a_lat of 15); over +-4 m the car reaches ~14.8
+CURVATURE_STRIDE = 4
+
+
+def curvature(xy: np.ndarray, closed: bool, stride: int = CURVATURE_STRIDE) -> np.ndarray:
     """Signed curvature at each point (Menger: the points `stride` before and after); 0 at an open path's ends."""
     n = len(xy)
     k = np.zeros(n)

@@ -10,10 +10,8 @@ from services.sim.closed_loop import DvActuators, run_closed_loop
 from services.sim.vehicle import VehicleParams
 
 
-# skidpad's cross-track error: 0.255 m measured (target 0.25 open: pure pursuit puts the rear axle on the circle,
-# the scored body origin 1.26 m ahead of it sits ~0.09 m outside; a look-ahead of 0.10 s/(m/s) gives 0.231 m)
-@pytest.mark.parametrize("mission, lap_ratio, laps, xte", [("acceleration", 1.6, 1, 0.25), ("skidpad", 1.15, 4, 0.27),
-                                                           ("autocross", 1.30, 1, 0.25)])
+@pytest.mark.parametrize("mission, lap_ratio, laps, xte", [("acceleration", 1.6, 1, 0.25), ("skidpad", 1.15, 4, 0.25),
+                                                           ("autocross", 1.15, 1, 0.25)])
 def test_the_stack_completes_clean(mission, lap_ratio, laps, xte):
     track = load_track(mission)
     stack = run_closed_loop(track, mission, "stack", t_max_s=90)
