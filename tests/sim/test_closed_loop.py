@@ -11,15 +11,21 @@ from services.sim.vehicle import VehicleParams
 
 
 @pytest.mark.parametrize("mission, lap_ratio, laps, xte", [("acceleration", 1.6, 1, 0.25), ("skidpad", 1.15, 4, 0.25),
-                                                           ("autocross", 1.15, 1, 0.25)])
+                                                           ("autocross", 1.15, 1, 0.25), ("trackdrive", 1.15, 2, 0.25)])
 def test_the_stack_completes_clean(mission, lap_ratio, laps, xte):
-    track = load_track(mission)
+    """Each discipline on its built-in track (trackdrive: 2 of its 10 laps), ideal perception, against the truth
+    driver: completed, no cone, no emergency stop; trackdrive's laps after the first (the map known) within
+    1.10x the truth driver's (#16's target)."""
+    track = load_track(mission, laps if mission == "trackdrive" else None)
     stack = run_closed_loop(track, mission, "stack", t_max_s=90)
     truth = run_closed_loop(track, mission, "truth", t_max_s=90)
     assert stack.completed and stack.cones_hit == 0 and stack.emergency_stops == 0
     assert truth.completed and truth.cones_hit == 0
     assert len(stack.lap_times_s) == len(truth.lap_times_s) == laps  # skidpad: 2 right + 2 left circles
-    assert max(s / t for s, t in zip(stack.lap_times_s, truth.lap_times_s, strict=True)) <= lap_ratio
+    ratios = [s / t for s, t in zip(stack.lap_times_s, truth.lap_times_s, strict=True)]
+    assert max(ratios) <= lap_ratio
+    if mission == "trackdrive":
+        assert max(ratios[1:]) <= 1.10, ratios
     assert stack.cross_track_rmse_m <= xte
 
 
