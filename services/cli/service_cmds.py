@@ -6,6 +6,8 @@ import argparse
 import gc
 import json
 import logging
+import os
+import sys
 import threading
 
 from services import registry
@@ -38,7 +40,23 @@ def cmd_service(args: argparse.Namespace) -> int:
         node.run_forever()  # raises why a worker or source thread died: exit 2 (bad input) or 1 (a bug)
     finally:
         session.close()
-    return 0
+    _exit_at_once(0)
+    return 0  # not reached
+
+
+def _exit_at_once(code: int) -> None:
+    """End the process now, once the node has stopped and the session is closed, without the interpreter's
+    finalisation: native threads still alive then (zenoh's runtime, a transport's reader) that call back into
+    Python during it are ended by a forced unwind, which their Rust frames do not pass on: the process aborted
+    with "FATAL: exception not rethrown" (exit -6) after a complete run (seen once in `fsd run`'s simulator,
+    2026-12-24). Everything the service writes is written by then; logs and stdio are flushed here."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
 
 
 def cmd_up(args: argparse.Namespace) -> int:
