@@ -53,9 +53,9 @@ def test_the_laptop_gets_fresh_downsampled_state_after_a_stall_and_a_disconnect(
     # 200 Hz on the car, downsampled to <= 50 Hz towards the laptop; what flows below that is what a loaded car
     # produced and the 2 MB/s link carried (40-50 Hz quiet, 11.9 Hz once with the machine under 4x load)
     assert lap["state_hz_flowing"] is not None and 5.0 < lap["state_hz_flowing"] <= 55.0
-    # fresh again after the 5 s stall: 0.55-0.75 s when measured on 2026-12-17, 2.2 s on a quiet machine and 3.7 s
-    # in a loaded CI run on 2026-12-24 (a regression not yet found: see the #19 note); bounded here by what the
-    # link's own buffers and the router's laptop queue can hold, so a laptop stuck on a backlog still fails
+    # fresh again after the 5 s stall: 2.2 s on a quiet machine (also at 9fa9645, where this test was written) and
+    # 3.7 s once in a loaded CI run; bounded by what the link's buffers and the router's laptop queue can hold, so
+    # a laptop stuck on a backlog still fails (the 0.55-0.75 s of docs/benchmarks.md 2026-12-17: see the #19 note)
     assert lap["fresh_after_stall_s"] is not None and lap["fresh_after_stall_s"] < 5.0
     assert lap["fresh_after_return_s"] is not None and lap["fresh_after_return_s"] < 3.0
     assert lap["points"] <= 2.0 * SCENARIO["seconds"] + 2  # 10 Hz on the car, 2 Hz to the laptop
