@@ -67,11 +67,11 @@ class ControlCore(ServiceCore):
         self._reported: tuple[int, str] | None = None
         self._state_stamp: int | None = None
         self._fresh_since: int | None = None  # the state fresh at every tick since
+        self._now: int | None = None  # the last cycle's time: inputs without a time of this clock are dated by it
         self.on(keys.STATE, self._on_state)
         self.on(keys.SLAM_POSE, self._on_pose)
         self.on(keys.PLANNED_PATH, self._on_path)
         self.on(keys.HEALTH, self._on_health)
-        self._now: int | None = None  # the last cycle's time: inputs without a time of this clock are dated by it
 
     def _on_state(self, key: str, msg: Message) -> Sequence[Output]:
         s = cast(m.VehicleState, msg)

@@ -37,9 +37,9 @@ def order_chain(xy: np.ndarray, start: np.ndarray, heading: float, p: BoundaryPa
     `either`: cones that may belong to this boundary (orange ones: timing lines, lanes) when they lie on its
     `side` of the chain's direction (+1 left, -1 right) or ahead of it, not across the lane.
 
-    Each step takes the nearest free point within `max_step` that passes the turn and side rules; the points'
-    neighbours within `max_step` are sorted by distance once (one matrix), so a step reads a few candidates
-    instead of measuring every point (a plan chains ~100-300 map cones every 100 ms)."""
+    Each step takes the nearest free point within `max_step` that passes the turn and side rules: the points'
+    distances to each other are one matrix, computed once, and a step reads its point's row nearest first until
+    a candidate passes, instead of measuring every point (a plan chains ~100-300 map cones every 100 ms)."""
     own = np.asarray(xy, float).reshape(-1, 2)
     extra = np.zeros((0, 2)) if either is None else np.asarray(either, float).reshape(-1, 2)
     pts = np.vstack([own, extra])
@@ -59,7 +59,7 @@ def order_chain(xy: np.ndarray, start: np.ndarray, heading: float, p: BoundaryPa
     row = from_start
     while len(out) < p.max_cones:
         order = np.argsort(row, kind="stable")
-        chosen = -1
+        step = None
         for j in order[: int(np.count_nonzero(row <= p.max_step))].tolist():
             if not free[j]:
                 continue
@@ -69,15 +69,15 @@ def order_chain(xy: np.ndarray, start: np.ndarray, heading: float, p: BoundaryPa
                 continue
             if j >= n_own and side * (ux * dy - uy * dx) < -0.5:
                 continue
-            chosen = j
+            step = (j, dx / d, dy / d)
             break
-        if chosen < 0:
+        if step is None:
             break
+        chosen = step[0]
         free[chosen] = False
         out.append(chosen)
         if len(out) > 1:  # cone to cone (the car to the first cone is no direction of the boundary)
-            d = math.hypot(px[chosen] - x, py[chosen] - y)
-            ux, uy = (px[chosen] - x) / max(d, 1e-9), (py[chosen] - y) / max(d, 1e-9)
+            ux, uy = step[1], step[2]
         x, y = px[chosen], py[chosen]
         row = dist[chosen]
     return pts[out] if out else np.zeros((0, 2))

@@ -107,12 +107,14 @@ class PlannerCore(ServiceCore):
         if path is None:
             return ()
         xy, speed = path
-        if skidpad and self.skidpad is not None:
-            self.crossings = self.skidpad.crossings
-        finishing = self.skidpad.finishing if skidpad and self.skidpad is not None else self.finish_xy is not None
         out = m.PlannedPath(header=Header(stamp, 0, "enu"), xy=xy, speed=speed, closed=False,
-                            crossings=self.crossings, finishing=finishing)
+                            crossings=self.crossings, finishing=self.finishing)
         return [(keys.PLANNED_PATH.key(), out)]
+
+    @property
+    def finishing(self) -> bool:
+        """The mission's laps are done: the path now ends at the stop."""
+        return self.skidpad.finishing if self.skidpad is not None else self.finish_xy is not None
 
     def _count_laps(self, pose: np.ndarray) -> None:
         s = self.settings
@@ -138,7 +140,6 @@ class PlannerCore(ServiceCore):
                 path = np.vstack([[x, y], [x + math.cos(yaw), y + math.sin(yaw)]])
         return path, speed_profile(path, False, self.settings.limits, v_start=max(vx, 0.0))
 
-
     def plan_skidpad(self, pose: np.ndarray, vx: float) -> tuple[np.ndarray, np.ndarray] | None:
         """Skidpad: the rule book's figure eight (skidpad.py), fitted to the cones until the car reaches the
         crossing (from the car's place on each refit), then kept; the path is the next `horizon_m` of it from the
@@ -155,6 +156,7 @@ class PlannerCore(ServiceCore):
     def _skidpad_path(self, sp: Skidpad, car: np.ndarray, pose: np.ndarray, vx: float
                       ) -> tuple[np.ndarray, np.ndarray]:
         sp.advance(car)
+        self.crossings = sp.crossings
         path = sp.ahead(self.settings.horizon_m)
         if len(path) < 2:
             path = np.vstack([car, car + np.array([math.cos(pose[2]), math.sin(pose[2])])])
