@@ -71,12 +71,23 @@ class ServiceCore:
         try:
             return self.handle(key, msg)
         except Exception as e:
-            self.counts["handler_errors"] += 1
-            self.last_error = f"{type(e).__name__}: {e}"
-            n = self.counts["handler_errors"]
-            if n == 1 or n % 1000 == 0:
-                log.exception("%s: handler failed on %s (%d so far)", self.name, key, n)
+            self._failed("handler_errors", "", e, f"handler failed on {key}")
             return ()
+
+    def tick_safely(self, now_ns: int) -> Sequence[Output]:
+        """`tick` with `handle_safely`'s policy (counted as ``tick_errors``)."""
+        try:
+            return self.tick(now_ns)
+        except Exception as e:
+            self._failed("tick_errors", "tick: ", e, "tick failed")
+            return ()
+
+    def _failed(self, counter: str, prefix: str, e: Exception, what: str) -> None:
+        self.counts[counter] += 1
+        self.last_error = f"{prefix}{type(e).__name__}: {e}"
+        n = self.counts[counter]
+        if n == 1 or n % 1000 == 0:
+            log.exception("%s: %s (%d so far)", self.name, what, n)
 
     def reject(self, reason: str, detail: str = "") -> None:
         """Count (and remember) a rejected input; the service keeps running."""

@@ -179,28 +179,21 @@ class Node:
             self._last_stamp[key] = max(msg.header.stamp, last or 0)
             with self._core_lock:
                 outputs = self.core.handle_safely(key, msg)
-            for okey, omsg in outputs:
-                self._write_sinks(okey, omsg)
-                self.publish(okey, omsg)
-            if outputs:
-                self._lat.add((time.monotonic_ns() - t_recv) / 1e9)
+            self._emit_outputs(outputs, t_recv)
 
     def _run_tick(self, now_ns: int, t_queued: int) -> None:
         with self._core_lock:
-            try:
-                outputs = self.core.tick(now_ns)
-            except Exception as e:  # like a handler's exception: counted, the service runs on
-                self.core.counts["tick_errors"] += 1
-                self.core.last_error = f"tick: {type(e).__name__}: {e}"
-                if self.core.counts["tick_errors"] == 1:
-                    log.exception("%s: tick failed", self.name)
-                outputs = ()
+            outputs = self.core.tick_safely(now_ns)
         self.core.counts["ticks"] += 1
+        self._emit_outputs(outputs, t_queued)
+
+    def _emit_outputs(self, outputs: Sequence[tuple[str, Message]], t_in: int) -> None:
+        """A core's outputs to the sinks and Zenoh; the latency from the input's (or tick's) queueing."""
         for okey, omsg in outputs:
             self._write_sinks(okey, omsg)
             self.publish(okey, omsg)
         if outputs:
-            self._lat.add((time.monotonic_ns() - t_queued) / 1e9)
+            self._lat.add((time.monotonic_ns() - t_in) / 1e9)
 
     def _timer(self, period_ns: int, stop: threading.Event) -> None:
         """Queue a tick every period_ns of the node's clock (module doc); none before the clock has a time."""
