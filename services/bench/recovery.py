@@ -135,8 +135,10 @@ def run_chaos(track: str, kill: list[str], every_s: float, first_s: float, out_d
     """One `fsd run` with the kill sequence (module doc); the measured result (see `results`)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out_dir.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "services.cli.main", "run", "--track", track, "--seed", str(seed),
-           "--out-dir", str(out_dir), "--connect", endpoint]
+    # the truth driver: the kills measure the pipeline's recovery; with the stack driving, a killed estimator
+    # is an emergency stop by design (tests/sim/test_closed_loop_faults.py)
+    cmd = [sys.executable, "-m", "services.cli.main", "run", "--track", track, "--driver", "truth", "--seed",
+           str(seed), "--out-dir", str(out_dir), "--connect", endpoint]
     log = log or out_dir / "fsd_run.log"
     obs = Observer()
     kills: list[Kill] = []

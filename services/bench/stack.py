@@ -71,8 +71,9 @@ def make_recording(track: str, seed: int, work: Path) -> Path:
         work.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp.mcap")
         print(f"bench stack: simulating {track} (seed {seed}) into {path} ...", flush=True)
-        subprocess.run([PY, "-m", "services.cli.main", "sim", "--track", track, "--seed", str(seed), "-o", str(tmp),
-                        "--quiet"], check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        subprocess.run([PY, "-m", "services.cli.main", "sim", "--track", track, "--driver", "truth",
+                        "--seed", str(seed), "-o", str(tmp), "--quiet"],
+                       check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
         tmp.replace(path)
     return path
 

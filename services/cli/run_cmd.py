@@ -6,11 +6,12 @@ recording re-processed offline from its raw keys, per figure, and the services t
 The run's ports and device paths are chosen per run and handed to the children through
 $FSD_CONFIG_OVERRIDES, so two runs never collide.
 
-`--mission M`: the live closed loop (issue #16). The planner and control run too, the simulator is the car
-driven by the DV_* frames the gateway writes to its vehicle bus ([sim] driver = "stack"; the gateway's command
-allow-list opened by closed_loop.driving_config), the track defaults to the mission's, and the summary says
-whether the mission completed (the simulator's done flag: at rest in the stop zone after the laps). Without it
-the truth driver drives, as before.
+The stack drives (`--driver stack`, the default; issue #16): the live closed loop. The planner and control run
+too, the simulator is the car driven by the DV_* frames the gateway writes to its vehicle bus ([sim] driver =
+"stack"; the gateway's command allow-list opened by closed_loop.driving_config), the mission is the track's
+discipline unless --mission (whose track is the default then), and the summary says whether the mission
+completed (the simulator's done flag: at rest in the stop zone after the laps). `--driver truth` (the default
+with --no-lidar): the simulator's reference driver on its line, no planner or control.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from services.control.as_state import MISSIONS, AsState
 from services.recorder import mcap_io
 from services.runtime import carconfig
 from services.runtime.loopback import free_port
-from services.sim.cli import add_scenario_args, load_track
+from services.sim.cli import DRIVER_HELP, DRIVERS, add_scenario_args, load_track, resolve_driver
 
 PY = sys.executable
 # Services started by `fsd run` besides the simulator, in pipeline order (those that exist): the supervisor stops
@@ -96,16 +97,12 @@ def _check_inputs(args: argparse.Namespace) -> dict:
     """Bad input fails `fsd run` here, in one line, before anything starts: the car config, the track, the
     faults, the speed. (What only a service can check, e.g. its device, stops the run once it exits 2.)
     Returns the user's --set overrides."""
-    from services.sim.closed_loop import DRIVEN
     from services.sim.faults import FaultPlan
 
     user = carconfig.parse_set(args.set)
     carconfig.load(args.config, user)
-    if args.mission and args.mission not in DRIVEN:
-        raise InputError(f"--mission {args.mission}: not driven by the stack yet ({', '.join(DRIVEN)})")
-    if args.mission and args.no_lidar:
-        raise InputError("--mission needs the LiDAR: the planner drives on the SLAM map")
-    load_track(args.track, args.laps)
+    args.driver, args.mission = resolve_driver(args.driver, args.mission, args.no_lidar,
+                                               load_track(args.track, args.laps))
     FaultPlan.parse(args.fault, args.seed)
     if not args.speed > 0:
         raise InputError(f"--speed must be > 0, got {args.speed:g}")
@@ -202,7 +199,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         "recording": str(mcap_path),
         "track": args.track,
         "mission": args.mission or "",
-        "driver": "stack" if args.mission else "truth",
+        "driver": args.driver,
         "finished": sim_child.finished,
         "completed": bool(result.get("done")),  # the simulator's done flag: at rest in the stop zone, laps done
         "sim": result,
@@ -247,7 +244,7 @@ def _meta_args(args: argparse.Namespace) -> list[str]:
     """The recording's metadata (as `fsd sim` writes it, plus the mission and the driver)."""
     meta = {"track": args.track, "laps": load_track(args.track, args.laps).laps, "seed": args.seed,
             "lidar": not args.no_lidar, "faults": ";".join(args.fault), "mission": args.mission or "",
-            "driver": "stack" if args.mission else "truth"}
+            "driver": args.driver}
     return [a for k, v in meta.items() for a in ("--meta", f"{k}={v}")]
 
 
@@ -275,9 +272,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run")
     add_scenario_args(p, default_track="the mission's, else autocross")
     p.set_defaults(track=None)  # --mission M: the mission's track, else autocross
+    p.add_argument("--driver", choices=DRIVERS,
+                   help=DRIVER_HELP + "; the stack drives the simulated car live through the CAN command path")
     p.add_argument("--mission", choices=MISSIONS,
-                   help="the live closed loop: the planner and control drive the simulated car through the CAN "
-                        "command path, on the track of the mission unless --track (default: the truth driver)")
+                   help="the stack's mission, on the mission's track unless --track (default: the track's "
+                        "discipline; with --driver truth it only picks the track)")
     p.add_argument("--speed", type=float, default=1.0, help="real-time factor of the simulator")
     p.add_argument("--clock", choices=("sim", "wall"), default="sim",
                    help="receive stamps from the simulator's time (sim, default: honest however far it lags) or "

@@ -89,9 +89,10 @@ class EstimatorCore(ServiceCore):
         super().__init__()
         self.settings = st = settings or EstimatorSettings()
         self.geometry = geometry or Geometry()
-        if st.output_rate_hz <= 0 or st.history_s <= 0 or st.output_delay_s < 0 or st.snapshot_period_s < 0:
+        if (st.output_rate_hz <= 0 or st.history_s <= 0 or st.output_delay_s < 0 or st.snapshot_period_s < 0
+                or not 0 <= st.imu_wait_s < st.history_s):
             raise ValueError("estimator: output_rate_hz and history_s must be positive, output_delay_s and "
-                             "snapshot_period_s >= 0")
+                             "snapshot_period_s >= 0, imu_wait_s in [0, history_s)")
         self.event_log = event_log  # every event handed to the FusionCore, for the offline smoother
         self._period = round(NS / st.output_rate_hz)
         self._delay = round(st.output_delay_s * NS)
@@ -121,7 +122,8 @@ class EstimatorCore(ServiceCore):
 
     def _reset(self) -> None:
         self.fusion = FusionCore(self.settings.fusion_config())
-        self._order = Reorder(self._delay, self._history, self._future, self.counts)
+        self._order = Reorder(self._delay, self._history, self._future, self.counts,
+                              process_wait_ns=round(self.settings.imu_wait_s * NS))
         self._measure = Measurements(self.settings, self.geometry, self.fusion.config.imu_name, self.counts,
                                      self._state_at, self._gnss_lost)
         self._next_tick: int | None = None

@@ -10,6 +10,14 @@ the mapping (the steering and the gyro rate a wheel sample is read with) does no
 order of messages sharing a stamp. A message older than what was released (within the history)
 is released at once too, `late_applied`: the filter applies it at its true time (FusionCore rewinds its
 history), so it changes the states published after it, never those before.
+
+The horizon also waits for the IMU (`process_wait`: `imu_wait_s`): a tick is not published, nor a
+measurement released, past the newest IMU sample while that sample is at most `process_wait` behind the newest
+stamp. Live, a wheel-speed frame stamped after an IMU sample can arrive before it (the IMU takes one more hop,
+the ins); without the wait, that frame would publish the tick between them from a state predicted without the
+IMU sample that the same tick has offline, where inputs come in stamp order (a run's yaw rate RMSE 3x the
+offline re-run's; under load the ins's output lags the CAN streams' by up to ~90 ms). With the IMU more than
+the wait behind, ticks go on without it (flagged IMU timeout once it is past `timeouts_s.imu`).
 """
 
 from __future__ import annotations
@@ -41,8 +49,12 @@ class _RecentStamps:
 class Reorder:
     """newest: the newest stamp admitted; horizon: every message with a stamp before it has been released."""
 
-    def __init__(self, delay_ns: int, history_ns: int, future_ns: int, counts: Counts) -> None:
+    def __init__(self, delay_ns: int, history_ns: int, future_ns: int, counts: Counts,
+                 process_wait_ns: int = 0) -> None:
         self._delay, self._history, self._future, self._counts = delay_ns, history_ns, future_ns, counts
+        self._wait = process_wait_ns
+        self._process_newest: int | None = None  # the newest stamp of the process input (rank 0: the IMU)
+        self._oldest: int | None = None  # before the first IMU sample: the oldest stamp admitted
         self._rank = {name: RANK[kind] for name, kind in KIND.items()}
         self._heap: list[Item] = []
         self._n = 0
@@ -76,6 +88,10 @@ class Reorder:
         newest = self.newest
         if newest is None or stamp > newest:
             self.newest = newest = stamp
+        process = item[1] == 0
+        p = self._process_newest
+        if process and (p is None or stamp > p):
+            self._process_newest = p = stamp
         horizon = self.horizon
         if horizon is not None and stamp < horizon:
             self._counts["late_applied"] += 1
@@ -83,10 +99,17 @@ class Reorder:
             return []
         out: list[Output] = []
         heap = self._heap
-        eager = not self._delay and item[1] == 0  # the process input: nothing at its stamp goes before it
+        eager = not self._delay and process  # the process input: nothing at its stamp goes before it
         if not eager:
             heapq.heappush(heap, item)
         limit = newest - self._delay  # release everything strictly older
+        if p is not None:
+            if newest - p <= self._wait:  # not past the IMU while it is due (module doc)
+                limit = min(limit, stamp if eager else p + 1)
+        elif self._wait:  # no IMU sample yet: hold everything for up to the wait (the first may be older)
+            oldest = self._oldest = stamp if self._oldest is None else min(self._oldest, stamp)
+            if newest - oldest <= self._wait:
+                return out
         if horizon is None or limit > horizon:
             while heap and heap[0][0] < limit:
                 it = heapq.heappop(heap)

@@ -44,6 +44,7 @@ class EstimatorSettings:
     output_rate_hz: float = 200.0
     history_s: float = 0.5
     output_delay_s: float = 0.0
+    imu_wait_s: float = 0.1  # ticks wait this long (past the newest stamp) for a late IMU sample (reorder.py)
     max_future_s: float = 1.0
     reset_after_rejections: int = 400  # consecutive late/future messages that mean the time line jumped
     gyro_bias: bool = True

@@ -3,9 +3,10 @@
 Inputs: fsd/state (the estimator; its odometry carries SLAM's pose forward), fsd/slam/pose, fsd/slam/map.
 Every `plan_period_s` of state time it builds the midline through the map's coloured cones from the car
 (`boundaries.py`), resamples it at 1 m and gives it the speed profile of the car's limits (`speed_profile.py`),
-published on fsd/planner/path. It counts the timing-line crossings itself (the car passing within `crossing_m`
-of the centre of a pair of big orange cones); after the mission's laps the path ends `stop_after_m` past the
-line (`finishing`), where the speed profile brings the car to rest. Pure: the same inputs give the same paths.
+published on fsd/planner/path. Acceleration and skidpad follow the rule book's layouts fitted to the cones seen
+instead (`acceleration.py`, `skidpad.py`). It counts the timing-line crossings itself (the car passing within
+`crossing_m` of the centre of a pair of big orange cones); after the mission's laps the path ends `stop_after_m`
+past the line (`finishing`), where the speed profile brings the car to rest. Pure: the same inputs give the same paths.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from schemas import Header, Message, keys
 from schemas import messages as m
 from schemas.enums import ConeColour
 from services.common.localise import MapLocaliser
+from services.planner.acceleration import fit_straight
 from services.planner.boundaries import midline, resample
 from services.planner.skidpad import Skidpad, fit_frame
 from services.planner.speed_profile import SpeedLimits, speed_profile
@@ -44,6 +46,8 @@ class PlannerSettings:
     a_brake: float = 12.0
     v_max: float = 20.0
     horizon_m: float = 40.0  # skidpad: how much of the figure eight each path carries
+    acceleration_stop_m: float = 70.0  # acceleration: the path ends this far past the finish line, in the stop area
+    acceleration_v_max: float = 35.0  # [m/s] acceleration: the straight's speed cap instead of v_max
 
     def __post_init__(self) -> None:
         if self.mission not in MISSIONS:
@@ -75,6 +79,7 @@ class PlannerCore(ServiceCore):
         self._near_line = False
         self.finish_xy: np.ndarray | None = None
         self.skidpad: Skidpad | None = None
+        self._accel_start: np.ndarray | None = None  # acceleration: the start line once found
         self.on(keys.STATE, self._on_state)
         self.on(keys.SLAM_POSE, self._on_pose)
         self.on(keys.SLAM_MAP, self._on_map)
@@ -103,7 +108,13 @@ class PlannerCore(ServiceCore):
         if self._next_plan is not None and stamp < self._next_plan:
             return ()
         self._next_plan = stamp + round(self.settings.plan_period_s * 1e9)
-        path = self.plan_skidpad(pose, float(msg.x[3])) if skidpad else self.plan(pose, float(msg.x[3]))
+        vx = float(msg.x[3])
+        if skidpad:
+            path = self.plan_skidpad(pose, vx)
+        elif self.settings.mission == "acceleration":
+            path = self.plan_acceleration(pose, vx)
+        else:
+            path = self.plan(pose, vx)
         if path is None:
             return ()
         xy, speed = path
@@ -139,6 +150,21 @@ class PlannerCore(ServiceCore):
             if len(path) < 2:
                 path = np.vstack([[x, y], [x + math.cos(yaw), y + math.sin(yaw)]])
         return path, speed_profile(path, False, self.settings.limits, v_start=max(vx, 0.0))
+
+    def plan_acceleration(self, pose: np.ndarray, vx: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """Acceleration: the rule book's straight (acceleration.py) from the start line along the lane's cones,
+        to `acceleration_stop_m` past the finish line; the midline until the start line is seen."""
+        car = np.asarray(pose[:2], float)
+        st = fit_straight(*self.cones, car, float(pose[2]), self._accel_start)
+        if st is None:
+            return self.plan(pose, vx)
+        self._accel_start = np.array([st.x, st.y])
+        s = self.settings
+        path = st.path(car, s.acceleration_stop_m)
+        if len(path) < 2:
+            path = np.vstack([car, car + st.direction])
+        limits = SpeedLimits(s.a_lat, s.a_accel, s.a_brake, s.acceleration_v_max)
+        return path, speed_profile(path, False, limits, v_start=max(vx, 0.0))
 
     def plan_skidpad(self, pose: np.ndarray, vx: float) -> tuple[np.ndarray, np.ndarray] | None:
         """Skidpad: the rule book's figure eight (skidpad.py), fitted to the cones until the car reaches the

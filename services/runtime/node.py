@@ -173,10 +173,14 @@ class Node:
                 self._gaps.see(key, msg.header.seq)
                 self.latch.keep(key, payload)
             self.core.counts["received"] += 1
-            last = self._last_stamp.get(key)
-            if last is not None and msg.header.stamp < last:
-                self.core.counts["late"] += 1
-            self._last_stamp[key] = max(msg.header.stamp, last or 0)
+            if not isinstance(payload, Message):
+                # out of stamp order on its key, as received. Not for the node's own sources: their header stamps
+                # are the driver's best time at receive, which steps back once when its clock syncs (the DCU's
+                # Unix clock 0.35 s off GPS time in the simulator: ~280 raw CAN frames "late" every run)
+                last = self._last_stamp.get(key)
+                if last is not None and msg.header.stamp < last:
+                    self.core.counts["late"] += 1
+                self._last_stamp[key] = max(msg.header.stamp, last or 0)
             with self._core_lock:
                 outputs = self.core.handle_safely(key, msg)
             self._emit_outputs(outputs, t_recv)

@@ -54,6 +54,31 @@ def add_scenario_args(p: argparse.ArgumentParser, default_track: str = "trackdri
                         "--set sim.noise.gnss.profile=rtk --set services.estimator.noise.gnss.profile=rtk")
 
 
+DRIVERS = ("stack", "truth")
+DRIVER_HELP = ("stack (default): the product's planner and control drive on the services' own perception, the "
+               "track's discipline the mission unless --mission; truth: the simulator's reference driver on its "
+               "line (the default with --no-lidar, as the stack drives on the SLAM map)")
+
+
+def resolve_driver(driver: str | None, mission: str | None, no_lidar: bool, track: Track) -> tuple[str, str | None]:
+    """(driver, the stack's mission or None) of `fsd sim` / `fsd run`: the stack unless --driver truth, or
+    --no-lidar without --driver or --mission (the stack drives on the SLAM map, the LiDAR's)."""
+    from services.common.errors import InputError
+    from services.sim.closed_loop import DRIVEN
+
+    if driver is None:
+        driver = "truth" if no_lidar and not mission else "stack"
+    if driver == "truth":
+        return "truth", None
+    if no_lidar:
+        raise InputError("--driver stack and --mission need the LiDAR: the planner drives on the SLAM map "
+                         "(--driver truth drives without it)")
+    mission = mission or track.discipline
+    if mission not in DRIVEN:
+        raise InputError(f"mission {mission!r} is not driven by the stack yet ({', '.join(DRIVEN)})")
+    return "stack", mission
+
+
 def build_engine(args: argparse.Namespace):
     from services.runtime import carconfig
     from services.sim.engine import SimEngine
@@ -65,20 +90,14 @@ def build_engine(args: argparse.Namespace):
     return SimEngine(config, track, seed=args.seed, lidar=not args.no_lidar, faults=faults)
 
 
-def build_stack_loop(args: argparse.Namespace):
-    """`--driver stack`: the product's planner and control drive, on the services' own perception."""
-    from services.common.errors import InputError
+def build_stack_loop(args: argparse.Namespace, mission: str):
+    """The stack drives: the product's planner and control, on the services' own perception."""
     from services.runtime import carconfig
-    from services.sim.closed_loop import DRIVEN, StackLoop
+    from services.sim.closed_loop import StackLoop
     from services.sim.faults import FaultPlan
 
     config = carconfig.load(args.config, carconfig.parse_set(args.set))
     track = load_track(args.track, args.laps)
-    mission = args.mission or track.discipline
-    if mission not in DRIVEN:
-        raise InputError(f"--driver stack: mission {mission!r} is not driven by the stack yet ({', '.join(DRIVEN)})")
-    if args.no_lidar:
-        raise InputError("--driver stack needs the LiDAR: the planner drives on the SLAM map")
     return StackLoop(config, track, mission, track.laps, seed=args.seed, faults=FaultPlan.parse(args.fault, args.seed))
 
 
@@ -86,7 +105,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from services.recorder.mcap_io import McapSink
     from services.sim.engine import to_records
 
-    loop = build_stack_loop(args) if args.driver == "stack" else None
+    args.driver, mission = resolve_driver(args.driver, args.mission, args.no_lidar, load_track(args.track, args.laps))
+    loop = build_stack_loop(args, mission) if mission is not None else None
     engine = loop.engine if loop is not None else build_engine(args)
     counts: Counter[str] = Counter()
     t0 = time.monotonic()
@@ -113,7 +133,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         print(file=sys.stderr)
     print(json.dumps({"output": args.output, "sim_s": round(sim_s, 3), "wall_s": round(wall, 3),
                       "realtime_factor": round(sim_s / wall, 2) if wall else None, "records": sum(counts.values()),
-                      "done": bool(engine.scenario.done), "faults": engine.faults.counts,
+                      "done": bool(engine.scenario.done),
+                      "off_course": bool(engine.scenario.off_course), "faults": engine.faults.counts,
                       "keys": dict(sorted(counts.items())),
                       **({"mission": loop.result().summary()} if loop is not None else {})}))
     return 0
@@ -125,10 +146,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", required=True, help="MCAP file to write")
     p.add_argument("--compression", default="zstd", choices=["none", "lz4", "zstd"])
     p.add_argument("--quiet", action="store_true", help="no progress line")
-    p.add_argument("--driver", choices=["truth", "stack"], default="truth",
-                   help="truth: the simulator's reference driver on its line (default); stack: the product's planner "
-                        "and control on the services' own perception, in-process (the services' outputs are "
-                        "recorded too, and the mission's figures printed)")
+    p.add_argument("--driver", choices=DRIVERS,
+                   help=DRIVER_HELP + "; the stack runs in-process, faster than real time, its services' outputs "
+                        "recorded too and the mission's figures printed")
     p.add_argument("--mission", choices=["acceleration", "skidpad", "autocross", "trackdrive"],
                    help="the stack's mission (default: the track's discipline)")
     p.set_defaults(func=cmd_sim)

@@ -248,7 +248,7 @@ def run_closed_loop(track: Track, mission: str, driver: str = "stack", laps: int
     sc = Scenario(track, laps, params, commander=commander)
     sample: TruthSample = sc.sample()
     k_max = round(t_max_s / sc.dt)
-    while sc.k < k_max and not sample.done:
+    while sc.k < k_max and not sample.done and not sc.off_course:
         sample = sc.step()
         if sc.k % 5 == 0:  # 200 Hz, the truth's rate in a recording
             score.add(sample.t_ns, sample.x, sample.y, sample.yaw, sample.vx, sample.ay)

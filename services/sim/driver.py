@@ -37,6 +37,7 @@ class Driver:
         self._v, self._a = line.speed.tolist(), line.accel.tolist()
         self._h = line.heading.tolist()
         self.i = 0
+        self.offset = 0.0  # [m] the car's distance to the line at the last locate
         self.stopping = False
 
     @property
@@ -70,6 +71,7 @@ class Driver:
             moved = best - self.i
             self.i = best
             if moved < w - 1 or best >= n - 1:
+                self.offset = math.sqrt(best_d)  # [m] the car's distance to that sample
                 return best
 
     def command(self, st: VehicleState) -> Command:

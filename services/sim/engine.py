@@ -249,7 +249,7 @@ class SimEngine:
             while heap and heap[0][0] <= horizon:
                 yield heapq.heappop(heap)[2]
             if (truth.done and not (self.runs_on is not None and self.runs_on(truth.t_ns))) \
-                    or truth.t_ns >= self.t_max_ns:
+                    or truth.t_ns >= self.t_max_ns or self.scenario.off_course:
                 break
             truth = self.scenario.step()
         for e in map(self._can_emission, self.can.drain()):

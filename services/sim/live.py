@@ -300,7 +300,8 @@ class LiveSim:
                     write(channel, e.payload)
             if burst:
                 flush()
-            self.ended = self.ended or ("done" if engine.scenario.done else "time limit")
+            self.ended = self.ended or ("done" if engine.scenario.done else
+                                        "off course" if engine.scenario.off_course else "time limit")
             log.info("simulation finished (%s): %s", self.ended, self.transports.counts)
         finally:
             self.transports.close()

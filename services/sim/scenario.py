@@ -44,6 +44,10 @@ class TruthSample:
     done: bool  # at rest inside the stop zone after the last lap
 
 
+# a car driven by its own driver this far from the driving line has left the track (lanes are 3-5 m wide): the
+# run ends there, not at the time limit
+OFF_COURSE_M = 10.0
+
 class Scenario:
     """Stepper for one run; `line`, `vehicle` and `driver` are exposed for inspection."""
 
@@ -72,6 +76,7 @@ class Scenario:
         self.k = 0
         self.command = Command()
         self.done = False
+        self.off_course = False  # the own driver took the car OFF_COURSE_M off the line: the run is over
 
     @property
     def t_ns(self) -> int:
@@ -109,6 +114,7 @@ class Scenario:
             self.command = self.commander(self.t_ns, self.vehicle.state)
             (x, y), _, _ = kinematics_at(self.vehicle.state, (0.0, 0.0))
             self.driver.locate(x, y)  # the truth's progress only
+            self.off_course = self.off_course or self.driver.offset > OFF_COURSE_M
             self.driver.stopping = self.line.laps_done(self.driver.s) >= len(self.line.lap_s)
         self.vehicle.step(self.command, self.dt)
         self.k += 1

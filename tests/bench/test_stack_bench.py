@@ -37,8 +37,8 @@ def _run(cmd: list[str], deadline_s: float) -> str:
 def report(tmp_path_factory) -> tuple[dict, str]:
     work = tmp_path_factory.mktemp("stack")
     rec = work / "accel.mcap"
-    _run([sys.executable, "-m", "services.cli.main", "sim", "--track", "acceleration", "--seed", "1", "-o", str(rec),
-          "--quiet"], SIM_DEADLINE_S)
+    _run([sys.executable, "-m", "services.cli.main", "sim", "--track", "acceleration", "--driver", "truth",
+          "--seed", "1", "-o", str(rec), "--quiet"], SIM_DEADLINE_S)
     out = work / "stack.json"
     text = _run([sys.executable, "-m", "services.cli.main", "bench", "stack", "--recording", str(rec), "--speed", "1",
                  "--seconds", "3", "--work-dir", str(work), "--json", str(out)], BENCH_DEADLINE_S)

@@ -27,3 +27,18 @@ def run_to_end(args: list[str], out: Path, deadline_s: float) -> tuple[int, str,
         pytest.fail(f"fsd run {' '.join(args)} did not end within {deadline_s} s:\n{text[-4000:]}")
     runs = sorted(out.iterdir())
     return proc.returncode, text, runs[-1] if runs else None
+
+
+def assert_live_equals_offline(report: dict) -> None:
+    """The report's live/replay contract: no live figure worse than its offline twin beyond the tolerance, the
+    key figures present on both sides and within it."""
+    comp = report["comparison"]
+    figs = comp["figures"]
+    # update times are measured differently live (receive -> publish) and offline (the core's handle)
+    worse = [n for n in comp["worse"] if not n.startswith("slam.update")]
+    assert worse == [], {n: figs[n] for n in worse}
+    for name in ("estimator.position_rmse_m", "estimator.yaw_rate_rmse_dps", "lidar.precision",
+                 "lidar.position_error_median_m", "slam.poses_per_scan"):
+        f = figs[name]
+        assert f["live"] is not None and f["offline"] is not None, name
+        assert abs(f["rel_diff"]) <= comp["tolerance"], (name, f)

@@ -1,9 +1,11 @@
-"""The live closed loop, as `fsd run --mission acceleration` runs it: router, simulator, drivers, estimator, lidar,
-slam, planner, control and recorder as processes; the car drives itself on its own perception through the CAN
-command path (control -> fsd/cmd/can -> gateway -> DV_* frames on the fsdloop bus -> the simulated car).
+"""The live closed loop, as `fsd run --track acceleration` runs it (the stack is the default driver; the main job
+`fsd run` is the same on autocross): router, simulator, drivers, estimator, lidar, slam, planner, control and
+recorder as processes; the car drives itself on its own perception through the CAN command path (control ->
+fsd/cmd/can -> gateway -> DV_* frames on the fsdloop bus -> the simulated car); then the report, as a user sees
+it: live against the offline re-run, and the mission beside the truth driver's.
 
-Bounded: the READY -> go wait shortened to 1 s (rules: 5 s) and no offline report, ~14 s simulated; about a
-minute on a loaded 2-core machine (the simulator runs at ~0.25x real time there).
+Bounded: the READY -> go wait shortened to 1 s (rules: 5 s), ~14 s simulated; a few minutes on a loaded 2-core
+machine (the simulator runs at ~0.25x real time there), the report included.
 """
 
 from __future__ import annotations
@@ -17,17 +19,17 @@ from mcap.reader import make_reader
 from schemas import decode, keys
 from services.control.as_state import AsState
 from services.recorder import mcap_io
-from tests.integration.fsd_run import run_to_end
+from tests.integration.fsd_run import assert_live_equals_offline, run_to_end
 
-DEADLINE_S = 240  # a failed run is cut off here; a good one ends when the car stands in the stop zone
+DEADLINE_S = 480  # a failed run is cut off here; a good one ends when the car stands in the stop zone
 
 
 @pytest.fixture(scope="module")
 def mission_run(tmp_path_factory) -> dict:
-    rc, text, run = run_to_end(["--mission", "acceleration", "--seed", "0", "--no-report",
+    rc, text, run = run_to_end(["--track", "acceleration", "--seed", "0",
                                 "--set", "services.control.watchdog.ready_min_s=1.0"],
                                tmp_path_factory.mktemp("mission"), DEADLINE_S)
-    assert run and (run / "summary.json").exists(), f"no summary (exit {rc}):\n{text[-4000:]}"
+    assert run and (run / "report.json").exists(), f"no report (exit {rc}):\n{text[-4000:]}"
     counts: Counter[str] = Counter()
     states: list[int] = []
     for rec in mcap_io.read_records(run / "run.mcap"):
@@ -37,6 +39,7 @@ def mission_run(tmp_path_factory) -> dict:
     with open(run / "run.mcap", "rb") as f:
         meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
     return {"rc": rc, "text": text, "summary": json.loads((run / "summary.json").read_text()),
+            "report": json.loads((run / "report.json").read_text()),
             "counts": counts, "states": states, "meta": meta.get("fsd", {})}
 
 
@@ -69,3 +72,18 @@ def test_the_recording_holds_the_loop_and_its_metadata(mission_run) -> None:
     meta = mission_run["meta"]
     assert {k: meta.get(k) for k in ("track", "mission", "driver", "seed")} == {
         "track": "acceleration", "mission": "acceleration", "driver": "stack", "seed": "0"}
+
+
+def test_the_report_live_equals_offline_and_scores_the_mission(mission_run) -> None:
+    """The estimator publishes with no output delay while the car drives on it, yet each state is the offline
+    re-run's (its ticks wait for the IMU: services/estimator/reorder.py); the mission block beside the truth
+    driver's on the same track and seed."""
+    report = mission_run["report"]
+    assert report["failures"] == [], report["failures"]
+    assert_live_equals_offline(report)
+    mission = report["live"]["mission"]
+    assert {k: mission[k] for k in ("mission", "driver", "completed", "cones_hit", "emergency_stops")} == {
+        "mission": "acceleration", "driver": "stack", "completed": True, "cones_hit": 0, "emergency_stops": 0}
+    truth = report["live"]["baselines"]["truth_driver"]
+    assert truth["completed"] is True and truth["driver"] == "truth"
+    assert mission["lap_times_s"][0] < 1.5 * truth["lap_times_s"][0]

@@ -1,4 +1,5 @@
-"""The whole car live, as `fsd run` runs it: router, simulator, drivers, estimator, lidar, slam, recorder.
+"""The whole car live with the truth driver, as `fsd run --driver truth` runs it: router, simulator, drivers,
+estimator, lidar, slam, recorder (the stack driving, the default: test_live_mission.py).
 
 One bounded run of the acceleration track (about 8 s simulated) through a Zenoh router on loopback, then its
 report: what the services published live, scored against the truth, beside the same recording re-processed
@@ -13,7 +14,7 @@ import json
 
 import pytest
 
-from tests.integration.fsd_run import run_to_end
+from tests.integration.fsd_run import assert_live_equals_offline, run_to_end
 
 DEADLINE_S = 480  # the run (~8 s simulated; slower than real time on a loaded 2-core machine) plus its report
 # alignment rejections that mean a state came too late or never (services/runtime/align.py), and the old ones
@@ -22,8 +23,8 @@ NO_STATE = ("rejected.wait_expired", "rejected.queue_full", "rejected.no_state",
 
 @pytest.fixture(scope="module")
 def live_run(tmp_path_factory) -> dict:
-    rc, text, run = run_to_end(["--track", "acceleration", "--seed", "0"], tmp_path_factory.mktemp("live"),
-                               DEADLINE_S)
+    rc, text, run = run_to_end(["--track", "acceleration", "--driver", "truth", "--seed", "0"],
+                               tmp_path_factory.mktemp("live"), DEADLINE_S)
     assert run and (run / "report.json").exists(), f"no report (exit {rc}):\n{text[-4000:]}"
     report = json.loads((run / "report.json").read_text())
     return {"rc": rc, "text": text, "report": report, "summary": json.loads((run / "summary.json").read_text())}
@@ -57,13 +58,4 @@ def test_live_lidar_cones_are_precise(live_run):
 
 
 def test_live_figures_equal_the_offline_rerun(live_run):
-    comp = live_run["report"]["comparison"]
-    figs = comp["figures"]
-    # update times are measured differently live (receive -> publish) and offline (the core's handle)
-    worse = [n for n in comp["worse"] if not n.startswith("slam.update")]
-    assert worse == [], {n: figs[n] for n in worse}
-    for name in ("estimator.position_rmse_m", "lidar.precision", "lidar.position_error_median_m",
-                 "slam.poses_per_scan"):
-        f = figs[name]
-        assert f["live"] is not None and f["offline"] is not None, name
-        assert abs(f["rel_diff"]) <= comp["tolerance"], (name, f)
+    assert_live_equals_offline(live_run["report"])

@@ -10,7 +10,7 @@ from services.sim.closed_loop import DvActuators, run_closed_loop
 from services.sim.vehicle import VehicleParams
 
 
-@pytest.mark.parametrize("mission, lap_ratio, laps, xte", [("acceleration", 1.6, 1, 0.25), ("skidpad", 1.15, 4, 0.25),
+@pytest.mark.parametrize("mission, lap_ratio, laps, xte", [("acceleration", 1.05, 1, 0.25), ("skidpad", 1.15, 4, 0.25),
                                                            ("autocross", 1.15, 1, 0.25), ("trackdrive", 1.15, 2, 0.25)])
 def test_the_stack_completes_clean(mission, lap_ratio, laps, xte):
     """Each discipline on its built-in track (trackdrive: 2 of its 10 laps), ideal perception, against the truth
@@ -66,7 +66,8 @@ def test_fsd_sim_driver_stack_on_its_own_perception(tmp_path, capsys):
     mission = report["mission"]
     assert mission["completed"] and mission["cones_hit"] == 0 and mission["emergency_stops"] == 0
     assert mission["mission"] == "acceleration" and mission["perception"].startswith("stack")
-    assert len(mission["lap_times_s"]) == 1 and 3.5 < mission["lap_times_s"][0] < 10.0
+    # the rule book's straight (services/planner/acceleration.py): full throttle to the finish line
+    assert len(mission["lap_times_s"]) == 1 and 3.5 < mission["lap_times_s"][0] < 4.5
     assert mission["cross_track_rmse_m"] < 0.25
     counts = report["keys"]
     assert counts[keys.STATE.key()] > 1000 and counts[keys.SLAM_MAP.key()] > 10 and counts[keys.CONES.key()] > 100
@@ -85,13 +86,26 @@ def test_fsd_sim_driver_stack_on_its_own_perception(tmp_path, capsys):
     for k in ("lap_times_s", "cross_track_rmse_m", "peak_lat_accel_mps2"):  # the loop's own figures, from the file
         assert scored[k] == mission[k], k
     assert truth["driver"] == "truth" and truth["completed"] and truth["cones_hit"] == 0
-    assert truth["source"] == "fast closed loop" and truth["lap_times_s"][0] < mission["lap_times_s"][0]
+    # as fast as the truth driver: both at the car's traction limit on the straight (7.2 s on the midline)
+    assert truth["source"] == "fast closed loop" and mission["lap_times_s"][0] <= 1.05 * truth["lap_times_s"][0]
     assert "truth_driver" not in text.split("mission acceleration")[0]  # not an estimator column
     assert (tmp_path / "mission.png").stat().st_size > 20_000
 
 
+def test_the_stack_is_the_default_driver() -> None:
+    """`fsd sim` / `fsd run`: the stack drives the track's discipline unless --driver truth, or --no-lidar alone."""
+    from services.sim.cli import load_track, resolve_driver
+
+    skidpad = load_track("skidpad")
+    assert resolve_driver(None, None, False, skidpad) == ("stack", "skidpad")
+    assert resolve_driver(None, "autocross", False, skidpad) == ("stack", "autocross")
+    assert resolve_driver("truth", "autocross", False, skidpad) == ("truth", None)
+    assert resolve_driver(None, None, True, skidpad) == ("truth", None)  # no LiDAR: the truth driver
+
+
 @pytest.mark.parametrize("argv, problem", [
-    (["--track", "acceleration", "--driver", "stack", "--no-lidar"], "needs the LiDAR"),
+    (["--track", "acceleration", "--driver", "stack", "--no-lidar"], "need the LiDAR"),
+    (["--track", "acceleration", "--mission", "acceleration", "--no-lidar"], "need the LiDAR"),
 ])
 def test_fsd_sim_driver_stack_refusals_are_one_line(tmp_path, capsys, argv, problem):
     from services.cli.main import main

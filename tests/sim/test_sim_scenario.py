@@ -66,3 +66,17 @@ def test_bad_arguments_rejected():
         Scenario(skidpad(), dt=0.5)
     with pytest.raises(ValueError, match="laps"):
         Scenario(autocross(), laps=0)
+
+
+def test_a_car_its_own_driver_takes_off_the_track_ends_the_run() -> None:
+    """Full lock and throttle from the acceleration start: the car circles off the straight; the run ends once
+    it is OFF_COURSE_M from the line (not at the 900 s time limit), and is not done."""
+    from services.sim.scenario import OFF_COURSE_M, Scenario
+    from services.sim.track_builtin import builtin_track
+    from services.sim.vehicle import Command
+
+    sc = Scenario(builtin_track("acceleration"), commander=lambda t_ns, st: Command(steer=0.3, drive_torque=300.0))
+    while not sc.off_course and sc.t_ns < 30e9:
+        sc.step()
+    assert sc.off_course and not sc.done
+    assert sc.t_ns < 15e9 and sc.driver.offset > OFF_COURSE_M

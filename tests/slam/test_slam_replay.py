@@ -32,8 +32,9 @@ NS = 1_000_000_000
 def run_inputs(tmp_path_factory) -> tuple[list, list]:
     """(states, cones) of the replayed run: [(stamp, message)] each, in stamp order (stamp = arrival below)."""
     rec = tmp_path_factory.mktemp("slam_replay") / "accel.mcap"
-    subprocess.run([sys.executable, "-m", "services.cli.main", "sim", "--track", "acceleration", "--seed", "2", "-o",
-                    str(rec), "--quiet"], check=True, cwd=ROOT, timeout=300, stdout=subprocess.DEVNULL)
+    subprocess.run([sys.executable, "-m", "services.cli.main", "sim", "--track", "acceleration", "--driver", "truth",
+                    "--seed", "2", "-o", str(rec), "--quiet"],
+                   check=True, cwd=ROOT, timeout=300, stdout=subprocess.DEVNULL)
     cfg = load(None, {"services.estimator.output_delay_s": 0.0})
     done = run_pipeline(mcap_io.read_records(rec), cfg, services=("gateway", "ins", "estimator", "lidar"))
     states = [(r.stamp, decode(r.key, r.payload)) for r in done.records if r.key == STATE]
