@@ -66,7 +66,7 @@ class Scenario:
     seconds: float = 20.0
     stall_at_s: float = 4.0
     stall_s: float = 5.0
-    disconnect_at_s: float = 13.0
+    disconnect_at_s: float = 14.0  # 5 s after the stall ends: the stall's recovery is measured on its own
     down_s: float = 1.0
     profile: LinkProfile = PIT_LANE
     laptop_qos: bool = True  # False: without the router's laptop rules (the control case: the car blocks)
@@ -145,8 +145,8 @@ def _router(tmp: Path, car_ep: str, laptop_ep: str, passwords: dict[str, str],
 
 
 def _laptop_session(port: int, password: str, ca: Path) -> zenoh.Session:
-    cfg = zsession.make_config("client", connect=[f"tls/127.0.0.1:{port}"], user="laptop", password=password)
-    cfg.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(ca)))
+    cfg = zsession.make_config("client", connect=[f"tls/127.0.0.1:{port}"], user="laptop", password=password,
+                               tls_ca=str(ca))
     # a laptop is another host: on this one zenoh would hand every payload over 3 KB through shared memory,
     # past the link model (the TCP link then carries only the references)
     cfg.insert_json5("transport/shared_memory/enabled", "false")
@@ -397,20 +397,23 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="fsd bench laptop", description=__doc__.split("\n\n")[0])
     ap.add_argument("--laptops", type=int, nargs="+", default=[0, 1, 2, 3], help="laptop counts to run (0: none)")
     ap.add_argument("--seconds", type=float, default=20.0,
-                    help="of the drive; the stall is at 4 s, the 1 s disconnect 6 s before the end (>= 15)")
+                    help="of the drive (>= 19): a 5 s stall from 4 s, a 1 s disconnect 5 s after the stall")
     ap.add_argument("--repeat", type=int, default=1, help="runs per laptop count, interleaved; the median p99 counts")
     ap.add_argument("--no-laptop-qos", action="store_true",
                     help="without the router's laptop rules (QoS overwrite, downsampling): the control case")
     ap.add_argument("--json", action="store_true", help="print the results as JSON only")
     args = ap.parse_args(argv)
-    if args.seconds < 15.0:
-        ap.error("--seconds: at least 15 (a 5 s stall from 4 s, then a disconnect)")
+    base = Scenario()
+    cut_at = base.stall_at_s + base.stall_s + 5.0  # the stall's own recovery, measured before the link is cut
+    if args.seconds < cut_at + base.down_s + 4.0:
+        ap.error(f"--seconds: at least {cut_at + base.down_s + 4.0:g} (a 5 s stall from 4 s, the link cut at "
+                 f"{cut_at:g} s for 1 s, then 4 s to see the laptops fresh again)")
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # unwind: the router and the laptops stop too
     runs = []
     for i in range(args.repeat):
         for n in args.laptops:
             runs.append(run_scenario(Scenario(laptops=n, seconds=args.seconds, laptop_qos=not args.no_laptop_qos,
-                                              disconnect_at_s=args.seconds - 6.0)))  # back 5 s before the end
+                                              disconnect_at_s=cut_at)))
             car = runs[-1]["car"]
             print(f"run {i + 1}/{args.repeat}, {n} laptops: p99 {car['latency_p99_ms']} ms, lost "
                   f"{car['recording_lost']}, {json.dumps(runs[-1]['laptops'])}", file=sys.stderr, flush=True)

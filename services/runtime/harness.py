@@ -28,7 +28,8 @@ def drive(
 ) -> Iterator[Record]:
     """Feed the core; yield its outputs as Records (payload encoded). A core's exception is counted as the live
     node counts it (`ServiceCore.handle_safely`). `on_handled(outputs, seconds)` sees each handle's outputs and
-    its duration (the pipeline's update times)."""
+    its duration (the pipeline's update times). A core with `tick_period_ns` (the control) is ticked as its node
+    ticks it, every period from the first input's stamp, each tick before the inputs stamped after it."""
     seq = SeqStamper()
 
     def emit(outputs: Iterable[Output], log_time: int) -> Iterator[Record]:
@@ -39,7 +40,13 @@ def drive(
             yield Record(key, encode(msg, key), msg.header.stamp, log_time, msg.header.seq)
 
     last_log = 0
+    period, next_tick = core.tick_period_ns, None
     for rec in ordered_inputs(core, records):
+        if period > 0:
+            next_tick = rec.stamp if next_tick is None else next_tick
+            while next_tick <= rec.stamp:
+                yield from emit(core.tick_safely(next_tick), next_tick)
+                next_tick += period
         try:
             msg = decode(rec.key, rec.payload)
         except SchemaError as e:

@@ -22,6 +22,7 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ENV_CONNECT = "FSD_ZENOH_CONNECT"
 ENV_USER = "FSD_ZENOH_USER"
 ENV_PASSWORD = "FSD_ZENOH_PASSWORD"
+ENV_TLS_CA = "FSD_ZENOH_TLS_CA"  # the CA certificate (PEM) a client checks a tls/ router's certificate against
 CLI_TIMEOUT_S = 3.0  # a command-line verb's connect timeout: it fails in one line instead of waiting for ever
 # batches (64 KB each) per priority queue of every link (zenoh's default: 2; at most 16; allocated lazily)
 ROUTER_QUEUE = {"control": 2, "real_time": 4, "interactive_high": 8, "interactive_low": 8, "data_high": 16,
@@ -47,8 +48,11 @@ def make_config(
     user: str | None = None,
     password: str | None = None,
     config_file: str | None = None,
+    tls_ca: str | None = None,
 ) -> zenoh.Config:
-    """A zenoh.Config with scouting disabled. A config_file (json5, e.g. the router's ACL) is loaded first."""
+    """A zenoh.Config with scouting disabled. A config_file (json5, e.g. the router's ACL) is loaded first.
+    tls_ca (default $FSD_ZENOH_TLS_CA): the CA certificate a client checks a tls/ endpoint's router against (the
+    laptop's; without it zenoh trusts Mozilla's roots only, which a car's own CA is not among)."""
     cfg = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     cfg.insert_json5("mode", json.dumps(mode))
     cfg.insert_json5("scouting/multicast/enabled", "false")
@@ -67,6 +71,9 @@ def make_config(
         cfg.insert_json5("listen/endpoints", "[]")
     user = user or os.environ.get(ENV_USER)
     password = password or os.environ.get(ENV_PASSWORD)
+    tls_ca = tls_ca or os.environ.get(ENV_TLS_CA)
+    if tls_ca:
+        cfg.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(tls_ca)))
     if user and password:
         cfg.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
         cfg.insert_json5("transport/auth/usrpwd/password", json.dumps(password))

@@ -34,7 +34,8 @@ def cmd_view(args: argparse.Namespace) -> int:
     install_stop_signals(stop)
     # live: the session first, so that no router (or refused credentials) fails before rerun's slow import
     session = None if args.recording else zsession.open_client(
-        args.connect, timeout_s=zsession.CLI_TIMEOUT_S, stop=stop, user=args.user, password=args.password)
+        args.connect, timeout_s=zsession.CLI_TIMEOUT_S, stop=stop, user=args.user, password=args.password,
+        tls_ca=args.tls_ca)
     try:
         return _view(args, session, stop)
     finally:
@@ -102,6 +103,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--connect", help=f"Zenoh endpoint (default ${zsession.ENV_CONNECT} or {zsession.DEFAULT_ENDPOINT})")
     p.add_argument("--user", help=f"Zenoh user (default ${zsession.ENV_USER})")
     p.add_argument("--password", help=f"Zenoh password (default ${zsession.ENV_PASSWORD})")
+    p.add_argument("--tls-ca", metavar="CA.pem",
+                   help=f"for a tls/ endpoint: the CA certificate of the car's router (default ${zsession.ENV_TLS_CA})")
     p.add_argument("--save", metavar="OUT.rrd", help="write the view to an .rrd file (alone: no viewer, headless)")
     p.add_argument("--web", action="store_true", help="serve rerun's web viewer on 127.0.0.1 and print its URL")
     p.add_argument("--spawn", action="store_true", help="also start the native viewer when --save or --web is given")

@@ -210,3 +210,30 @@ def test_control_core_stops_the_car_when_a_service_goes_silent(silent, reason, b
             break
     assert tripped is not None and tripped[1] == reason
     assert bound_s <= (tripped[0] - last) / NS <= bound_s + 0.02  # inputs dated by the previous tick
+
+
+def test_offline_the_control_is_ticked_as_its_node_ticks_it():
+    """`fsd process control` / the offline pipeline (services/runtime/harness.drive): the core's tick every
+    period_s from the first input's stamp, each before the inputs stamped after it; 4 DV frames per 10 ms."""
+    from schemas import Header, encode, keys
+    from schemas import messages as m
+    from services.common.record import Record
+    from services.control.core import ControlCore, ControlSettings
+    from services.runtime.harness import drive
+
+    path_xy = np.stack([np.arange(0.0, 60.0), np.zeros(60)], 1)
+    recs = []
+    t0 = 1_000_000_000
+    for i in range(200):  # 1 s of states at 200 Hz, a path every 100 ms
+        t = t0 + i * 5_000_000
+        if i % 20 == 0:
+            path = m.PlannedPath(header=Header(t), xy=path_xy, speed=np.full(60, 8.0), closed=False, crossings=0,
+                                 finishing=False)
+            recs.append(Record(keys.PLANNED_PATH.key(), encode(path, keys.PLANNED_PATH.key()), t, t, 0))
+        recs.append(Record(keys.STATE.key(), encode(_state(t, 0.0), keys.STATE.key()), t, t, i))
+    out = list(drive(ControlCore(ControlSettings(mission="autocross")), recs))
+    cmd = [r for r in out if r.key == keys.CAN_COMMAND.key("vehicle")]
+    ticks = sorted({r.stamp for r in cmd})
+    assert ticks[0] == t0 and np.all(np.diff(ticks) == 10_000_000)
+    assert len(ticks) == 100 and len(cmd) == 4 * 100  # t0 .. t0 + 0.99 s (the last input is at t0 + 0.995 s)
+    assert any(r.key == keys.AS_STATUS.key() for r in out)
