@@ -11,7 +11,10 @@ are seen yet.
 of the car (the start line), its direction the least-squares line through the lane's cones (blue and yellow
 together, their mean lateral offset cancelling; cones more than `OUTLIER_M` off the line left out), refitted
 as more of the lane comes into view. The path runs from the car's foot point on that line to `stop_m` past
-the finish line, where the speed profile brings the car to rest.
+the finish line, where the speed profile brings the car to rest, or to just before a cone seen in the lane past
+the finish (the cones that close the exit lane), if nearer. The rules' exit lane is 100 m; a layout with a
+shorter one (EUFS's acceleration.csv: 25 m) needs `acceleration_stop_m` set below it, since the LiDAR sees its
+closing cones too late to stop from full speed.
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ LENGTH_M = 75.0  # start line -> finish line
 OUTLIER_M = 2.5  # a lane cone farther than this from the fitted line is not the lane's (half width + 1 m)
 LINE_GROUP_M = 6.0  # big orange cones within this of each other are one timing line
 DS_M = 1.0  # path resolution (as the midline's)
+IN_LANE_M = 1.0  # a cone this close to the straight's line is in the lane, not beside it
+STOP_BEFORE_M = 2.0  # the path ends this far before a cone in the lane past the finish (the exit lane's end)
 MIN_SPREAD_M = 8.0  # the lane's cones span at least this along the straight before they set its direction
 
 
@@ -46,10 +51,11 @@ class Straight:
         """Distance of points (N, 2) along the straight from the start line [m]."""
         return (np.asarray(xy, float) - (self.x, self.y)) @ self.direction
 
-    def path(self, car: np.ndarray, stop_m: float) -> np.ndarray:
-        """Points every DS_M on the straight from the car's foot point to stop_m past the finish line."""
+    def path(self, car: np.ndarray, stop_m: float, blocked_m: float = math.inf) -> np.ndarray:
+        """Points every DS_M on the straight from the car's foot point to stop_m past the finish line, or
+        STOP_BEFORE_M before `blocked_m` (along the straight) if that is nearer."""
         s0 = float(self.along(car[None, :])[0])
-        end = LENGTH_M + stop_m
+        end = min(LENGTH_M + stop_m, blocked_m - STOP_BEFORE_M)
         s = np.arange(s0, end, DS_M)
         if len(s) == 0 or end - s[-1] > 1e-6:
             s = np.append(s, end)
@@ -105,3 +111,16 @@ def fit_straight(xy: np.ndarray, colour: np.ndarray, car: np.ndarray, car_headin
     is_lane = (colour == ConeColour.BLUE) | (colour == ConeColour.YELLOW)
     heading = _lane_heading(xy[is_lane], colour[is_lane], start, car_heading)  # the car faces down the straight
     return Straight(float(start[0]), float(start[1]), heading)
+
+
+def blocked_at(straight: Straight, xy: np.ndarray) -> float:
+    """Distance along the straight of the nearest cone seen in the lane past the finish line (the cones that
+    close the exit lane), inf if none: the path stops before it whatever the configured stop distance. Before
+    the finish a cone in the lane is not the layout's (a false detection) and does not shorten the path."""
+    if len(xy) == 0:
+        return math.inf
+    d = straight.direction
+    rel = np.asarray(xy, float) - (straight.x, straight.y)
+    along, lateral = rel @ d, rel @ np.array([-d[1], d[0]])
+    hit = along[(np.abs(lateral) < IN_LANE_M) & (along > LENGTH_M)]
+    return float(hit.min()) if len(hit) else math.inf

@@ -22,7 +22,7 @@ from schemas import Header, Message, keys
 from schemas import messages as m
 from schemas.enums import ConeColour
 from services.common.localise import MapLocaliser
-from services.planner.acceleration import fit_straight
+from services.planner.acceleration import blocked_at, fit_straight
 from services.planner.boundaries import midline, resample
 from services.planner.skidpad import Skidpad, fit_frame
 from services.planner.speed_profile import SpeedLimits, speed_profile
@@ -160,7 +160,7 @@ class PlannerCore(ServiceCore):
             return self.plan(pose, vx)
         self._accel_start = np.array([st.x, st.y])
         s = self.settings
-        path = st.path(car, s.acceleration_stop_m)
+        path = st.path(car, s.acceleration_stop_m, blocked_at(st, self.cones[0]))
         if len(path) < 2:
             path = np.vstack([car, car + st.direction])
         limits = SpeedLimits(s.a_lat, s.a_accel, s.a_brake, s.acceleration_v_max)

@@ -20,7 +20,7 @@ import copy
 import math
 from collections import Counter, deque
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import cast
 
 import numpy as np
@@ -36,6 +36,7 @@ from services.gateway.dbc_map import DEFAULT_DBC_PATHS, load_dbcs
 from services.planner.core import PlannerCore, PlannerSettings
 from services.planner.speed_profile import SpeedLimits
 from services.runtime.carconfig import CarConfig
+from services.runtime.config_section import load_section
 from services.runtime.core import SeqStamper, ServiceCore
 from services.sim.scenario import Scenario, TruthSample
 from services.sim.score import LoopResult, Score
@@ -173,13 +174,18 @@ def driving_config(config: CarConfig) -> CarConfig:
 
 
 def driving_cores(mission: str, laps: int, limits: SpeedLimits | None = None,
-                  loop: LoopParams | None = None) -> tuple[PlannerCore, ControlCore]:
-    loop = loop or LoopParams()
-    lim = limits or SpeedLimits()
-    planner = PlannerCore(PlannerSettings(mission=mission, laps=laps, stop_after_m=loop.stop_after_m,
-                                          crossing_m=loop.crossing_m, a_lat=lim.a_lat, a_accel=lim.a_accel,
-                                          a_brake=lim.a_brake, v_max=lim.v_max))
-    return planner, ControlCore(ControlSettings(mission=mission))
+                  loop: LoopParams | None = None, config: CarConfig | None = None) -> tuple[PlannerCore, ControlCore]:
+    """The planner and control cores of a closed loop: the car config's [services.planner] / [services.control]
+    (as `fsd service planner|control` build them; their defaults without a config), the mission and laps set;
+    `limits` and `loop` override the speed limits and the stop / crossing distances where given (tests)."""
+    plan = load_section(config, "services.planner", PlannerSettings) if config is not None else PlannerSettings()
+    ctrl = load_section(config, "services.control", ControlSettings) if config is not None else ControlSettings()
+    over: dict[str, object] = {"mission": mission, "laps": laps}
+    if loop is not None:
+        over.update(stop_after_m=loop.stop_after_m, crossing_m=loop.crossing_m)
+    if limits is not None:
+        over.update(a_lat=limits.a_lat, a_accel=limits.a_accel, a_brake=limits.a_brake, v_max=limits.v_max)
+    return PlannerCore(replace(plan, **over)), ControlCore(replace(ctrl, mission=mission))
 
 
 class DvActuators:
@@ -242,7 +248,7 @@ def run_closed_loop(track: Track, mission: str, driver: str = "stack", laps: int
     score = Score.of(track)
     commander = None
     if driver == "stack":
-        planner, control = cores or driving_cores(mission, laps, limits, loop)
+        planner, control = cores or driving_cores(mission, laps, limits, loop, config)
         stack = InProcessStack(config, ("gateway",), (("planner", planner), ("control", control)))
         commander = LoopDriver(stack, control, DvActuators(params), SIM_EPOCH_NS, TruthFeed(track, loop))
     sc = Scenario(track, laps, params, commander=commander)
@@ -269,7 +275,7 @@ class StackLoop:
             raise ValueError(f"mission {mission!r}: the closed loop drives {', '.join(DRIVEN)} so far")
         self.mission = mission
         config = driving_config(config)
-        planner, self.control = driving_cores(mission, laps, limits, loop)
+        planner, self.control = driving_cores(mission, laps, limits, loop, config)
         self.stack = InProcessStack(config, registry.DEFAULT_UP, (("planner", planner), ("control", self.control)))
         self.engine = SimEngine(config, track, laps, seed=seed, lidar=lidar, faults=faults,  # type: ignore[arg-type]
                                 t_max_s=t_max_s, commander=self._command)

@@ -76,3 +76,18 @@ def test_the_planner_drives_the_whole_straight_at_speed(layout) -> None:
     assert speed.max() > 30.0 and speed[-1] == 0.0
     at_finish = speed[np.searchsorted(along, LENGTH_M)]
     assert at_finish > 30.0  # no braking before the finish line
+
+
+def test_a_cone_across_the_exit_lane_ends_the_path_before_it(layout) -> None:
+    """Cones closing the exit lane 30 m past the finish: the path stops 2 m before them, not 70 m past."""
+    from services.planner.acceleration import blocked_at
+
+    xy, colour, car = layout
+    st = fit_straight(*_seen(xy, colour, car, 20.0), car, HEADING)
+    closing = _on_map(np.array([[LENGTH_M - 0.25 + 30.0, 0.75], [LENGTH_M - 0.25 + 30.0, -0.75]]))
+    false_on_straight = _on_map(np.array([[30.0, 0.2]]))  # before the finish: a false cone, ignored
+    at = blocked_at(st, np.vstack([xy, closing, false_on_straight]))
+    assert at == pytest.approx(LENGTH_M + 30.0, abs=0.05)
+    path = st.path(car, 70.0, at)
+    assert float(st.along(path[-1:])[0]) == pytest.approx(LENGTH_M + 28.0, abs=0.05)
+    assert blocked_at(st, xy) > LENGTH_M + 100.0  # the built-in layout: its 100 m lane closes at its end

@@ -29,6 +29,24 @@ def test_the_stack_completes_clean(mission, lap_ratio, laps, xte):
     assert stack.cross_track_rmse_m <= xte
 
 
+@pytest.mark.parametrize("name, mission, overrides", [
+    ("acceleration", "acceleration", {"services.planner.acceleration_stop_m": 20.0}),  # its exit lane is 25 m
+    ("skidpad", "skidpad", {}), ("small_track", "autocross", {})])
+def test_every_track_file_in_the_repository_completes_clean(name, mission, overrides):
+    """tests/data/tracks (EUFS's layouts), ideal perception: completed, no cone, no emergency stop, within the
+    autocross pace target of the truth driver. EUFS's acceleration.csv closes its exit lane 25 m past the finish,
+    not the rules' 100 m: the car's config says so (acceleration_stop_m), as a team's would for such a venue."""
+    from services.runtime import carconfig
+    from tests.conftest import ROOT
+
+    track = load_track(str(ROOT / "tests" / "data" / "tracks" / f"{name}.csv"))
+    config = carconfig.load(None, overrides)
+    stack = run_closed_loop(track, mission, "stack", t_max_s=90, config=config)
+    truth = run_closed_loop(track, mission, "truth", t_max_s=90, config=config)
+    assert stack.completed and stack.cones_hit == 0 and stack.emergency_stops == 0
+    assert sum(stack.lap_times_s) <= 1.30 * sum(truth.lap_times_s)
+
+
 def test_the_car_side_decodes_the_frames_and_brakes_in_an_emergency():
     from services.gateway.commands import DEFAULT_ALLOW_LIST, CommandEncoder
     from services.gateway.dbc_map import DEFAULT_DBC_PATHS, load_dbcs
