@@ -4,7 +4,6 @@ WebSocket protocol: advertise, subscribe, binary message data), translated as in
 from __future__ import annotations
 
 import json
-import struct
 import threading
 import time
 
@@ -19,10 +18,9 @@ from services.foxglove.live import ServeError, serve, start
 from services.runtime import zsession
 from services.runtime.loopback import free_port
 from tests.conftest import wait_for
+from tests.foxglove.client import SUBPROTOCOLS, Client
 
 STAMP = 1_464_350_418_123_456_789
-SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]  # the SDK's and the original protocol's
-MESSAGE_DATA = 0x01
 
 
 def _state() -> bytes:
@@ -53,53 +51,6 @@ def _protobuf(ch: dict, data: bytes):
     return DecoderFactory().decoder_for("protobuf", schema)(data)
 
 
-class _Client:
-    """The client side of the protocol: every advertised channel kept (advertisements come whenever a topic's
-    first message does), message data per subscription."""
-
-    def __init__(self, ws) -> None:
-        self.ws, self.channels, self._subs = ws, {}, {}
-
-    def _next(self, deadline: float):
-        try:
-            msg = self.ws.recv(timeout=max(0.01, deadline - time.monotonic()))
-        except TimeoutError:
-            return None
-        if isinstance(msg, str):
-            body = json.loads(msg)
-            if body.get("op") == "advertise":
-                self.channels.update({ch["topic"]: ch for ch in body["channels"]})
-        return msg
-
-    def channel(self, topic: str, deadline: float) -> dict:
-        while topic not in self.channels and time.monotonic() < deadline:
-            self._next(deadline)
-        assert topic in self.channels, f"no advertise of {topic} before the deadline"
-        return self.channels[topic]
-
-    def subscribe(self, sub_id: int, ch: dict) -> None:
-        self._subs[sub_id] = ch["id"]
-        self.ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": sub_id, "channelId": ch["id"]}]}))
-
-    def data(self, sub_id: int, deadline: float) -> tuple[int, bytes]:
-        """The first message data of the subscription. Asked again each second without one: a subscription sent
-        right after the advertisement can reach the SDK's server before it registered the channel, which then
-        answers "unknown channel" and drops it (seen once in seven runs)."""
-        again = time.monotonic() + 1.0
-        while time.monotonic() < deadline:
-            if time.monotonic() > again:
-                self.ws.send(json.dumps({"op": "unsubscribe", "subscriptionIds": [sub_id]}))
-                self.ws.send(json.dumps({"op": "subscribe",
-                                         "subscriptions": [{"id": sub_id, "channelId": self._subs[sub_id]}]}))
-                again = time.monotonic() + 1.0
-            msg = self._next(min(deadline, again))
-            if isinstance(msg, bytes) and msg[0] == MESSAGE_DATA:
-                sid, log_time = struct.unpack_from("<IQ", msg, 1)
-                if sid == sub_id:
-                    return log_time, msg[13:]
-        raise AssertionError("no message data before the deadline")
-
-
 def test_live_state_reaches_a_websocket_client(router, config):
     stop = threading.Event()
     ready: list[str] = []
@@ -128,7 +79,7 @@ def test_live_state_reaches_a_websocket_client(router, config):
 
             threading.Thread(target=publish, daemon=True).start()
             try:
-                client = _Client(ws)
+                client = Client(ws)
                 ch = client.channel("/fsd/state", deadline)
                 assert ch["encoding"] == "json" and ch["schemaName"] == "fsd.VehicleState.values"
                 client.subscribe(7, ch)
