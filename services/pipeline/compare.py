@@ -70,8 +70,8 @@ def _figures() -> tuple[tuple[str, str, tuple[str, ...], str | float], ...]:
              ("slam.poses", "slam poses", ("counts", "slam_poses"), HIGHER),
              ("slam.poses_per_scan", "slam poses per scan", ("slam", "poses_per_scan"), HIGHER),
              ("slam.pose_rmse_m", "slam pose RMSE [m]", ("slam", "pose_rmse_m"), LOWER),
-             ("slam.update_p50_ms", "slam update p50 [ms] *", ("slam", "update_ms", "p50"), LOWER),
-             ("slam.update_p99_ms", "slam update p99 [ms] *", ("slam", "update_ms", "p99"), LOWER)]
+             ("slam.update_cpu_p50_ms", "slam update CPU p50 [ms] *", ("slam", "update_cpu_ms", "p50"), LOWER),
+             ("slam.update_cpu_p99_ms", "slam update CPU p99 [ms] *", ("slam", "update_cpu_ms", "p99"), LOWER)]
     return tuple(figs)
 
 
@@ -240,7 +240,7 @@ def format_comparison(comparison: dict) -> str:
                f"{'  ! worse' if f['worse'] else ''}" for f in figs.values()),
              f"(diff = (live - offline) / offline; ! = live more than {_pct(comparison['tolerance'])} worse than "
              f"offline (NEES: farther from {NEES_TARGET:g})"
-             + ("; * live: the node's receive-to-publish latency from its health, offline: SlamCore.handle time)"
+             + ("; * the SLAM core's CPU time per scan: live the node's (its health), offline the re-run's)"
                 if any(n.startswith("slam.update") for n in figs) else ")"),
              *(f"warning: {w}" for w in comparison.get("warnings", []))]
     return "\n".join(lines)

@@ -67,6 +67,7 @@ class StageResult:
     counts: dict[str, int] = field(default_factory=dict)
     wall_s: float = 0.0
     handle_s: list[float] = field(default_factory=list)  # per handle() with a Stage.timed output, seconds
+    handle_cpu_s: list[float] = field(default_factory=list)  # the same handles' CPU time (the live node's figure)
 
     def summary(self) -> dict:
         if not self.ran:
@@ -92,14 +93,16 @@ def _present(streams: Sequence[Stream], present_keys: set[str]) -> bool:
     return any(s.matches(k) for s in streams for k in present_keys)
 
 
-def _timer(timed: Stream | None, times: list[float]) -> Callable[[Sequence[Output], float], None] | None:
-    """The harness's on_handled: the duration of each handle that output `timed` (the stage's update time)."""
+def _timer(timed: Stream | None, res: StageResult) -> Callable[[Sequence[Output], float, float], None] | None:
+    """The harness's on_handled: the duration and CPU time of each handle that output `timed` (the stage's
+    update time)."""
     if timed is None:
         return None
 
-    def on_handled(outputs: Sequence[Output], seconds: float) -> None:
+    def on_handled(outputs: Sequence[Output], seconds: float, cpu_s: float) -> None:
         if any(timed.matches(k) for k, _ in outputs):
-            times.append(seconds)
+            res.handle_s.append(seconds)
+            res.handle_cpu_s.append(cpu_s)
 
     return on_handled
 
@@ -112,7 +115,7 @@ def run_stage(stage: Stage, core: ServiceCore, records: list[Record], handled: d
     inputs = [r for r in records if handled[r.key]]
     res = StageResult(stage.service, True, inputs=len(inputs))
     t0 = time.perf_counter()
-    out = list(harness.drive(core, inputs, on_handled=_timer(stage.timed, res.handle_s)))
+    out = list(harness.drive(core, inputs, on_handled=_timer(stage.timed, res)))
     res.wall_s = time.perf_counter() - t0
     res.outputs = dict(Counter(r.key for r in out))
     res.counts = dict(core.counts)

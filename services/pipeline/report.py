@@ -102,7 +102,20 @@ def _health_update_ms(health: list) -> dict | None:
             "p99": round(float(max(p99)), 3) if p99 else None, "source": "health"}
 
 
-def slam_section(msgs: dict[str, list], update_s: list[float] | None) -> dict | None:
+def _cpu_ms(cpu_s: list[float] | None, health: list) -> dict:
+    """The SLAM core's CPU time per update [ms]: offline from the re-run's handles, live from the node's last
+    health message (its window holds the last 4096 updates: a whole run up to ~7 minutes of scans)."""
+    if cpu_s:
+        a = np.asarray(cpu_s) * 1e3
+        return {"p50": round(float(np.percentile(a, 50)), 4), "p99": round(float(np.percentile(a, 99)), 4)}
+    last = next((h.details for h in reversed(health) if "handle_cpu.p50_ms" in h.details), None)
+    if last is None:
+        return {"p50": None, "p99": None}
+    return {"p50": last["handle_cpu.p50_ms"], "p99": last["handle_cpu.p99_ms"]}
+
+
+def slam_section(msgs: dict[str, list], update_s: list[float] | None,
+                 update_cpu_s: list[float] | None = None) -> dict | None:
     """{"slam": ...} figures of the last SLAM_MAP and the SLAM_POSEs against truth; None without them."""
     from services.slam.eval import evaluate_slam, pose_rmse
 
@@ -127,6 +140,7 @@ def slam_section(msgs: dict[str, list], update_s: list[float] | None) -> dict | 
         fig["update_ms"]["source"] = "pipeline"
     else:
         fig["update_ms"] = _health_update_ms(msgs["slam_health"]) or {"p50": None, "p95": None, "max": None}
+    fig["update_cpu_ms"] = _cpu_ms(update_cpu_s, msgs["slam_health"])
     fig["poses"] = len(est)
     fig["poses_per_scan"] = len(msgs["slam_pose"]) / len(msgs["cones"]) if msgs["cones"] else None
     if no_map:  # poses only: no map figures; the pose RMSE after the best rigid fit of the trajectory
@@ -254,7 +268,8 @@ def _score(comp: Completion, config: CarConfig, plots_dir: str | Path | None, se
 
         report.update(_finite(evaluate_lidar(scored, sensor_xy=config.mounting("lidar").xy)))
     slam_res = comp.stages.get("slam")
-    slam = slam_section(msgs, slam_res.handle_s if slam_res is not None and slam_res.ran else None)
+    ran = slam_res is not None and slam_res.ran
+    slam = slam_section(msgs, slam_res.handle_s if ran else None, slam_res.handle_cpu_s if ran else None)
     if slam is not None:
         report["slam"] = slam
     report["pipeline"] = comp.summary()
@@ -355,7 +370,10 @@ def _slam_table(s: dict) -> list[str]:
             f"errors {s['colour_errors']}",
             f"pose RMSE {_cell(s['pose_rmse_m'])} m (unaligned {_cell(s['pose_rmse_unaligned_m'])})",
             f"update [ms] p50 {_cell(u.get('p50'))} p95 {_cell(u.get('p95'))} max {_cell(u.get('max'))}"
-            + (f" ({u['source']})" if "source" in u else "")]
+            + (" (health: the node's receive -> publish latency)" if u.get("source") == "health" else
+               f" ({u['source']})" if "source" in u else "")
+            + (f"; core CPU p50 {_cell(c.get('p50'))} p99 {_cell(c.get('p99'))}"
+               if (c := s.get("update_cpu_ms", {})).get("p50") is not None else "")]
 
 
 def _pipeline_lines(p: dict) -> list[str]:

@@ -22,7 +22,7 @@ from schemas import Header, Message, keys
 from schemas import messages as m
 from schemas.enums import ConeColour
 from services.common.localise import MapLocaliser
-from services.planner.acceleration import blocked_at, fit_straight
+from services.planner.acceleration import LENGTH_M, Straight, blocked_at, fit_straight
 from services.planner.boundaries import midline, resample
 from services.planner.skidpad import Skidpad, fit_frame
 from services.planner.speed_profile import SpeedLimits, speed_profile
@@ -79,7 +79,7 @@ class PlannerCore(ServiceCore):
         self._near_line = False
         self.finish_xy: np.ndarray | None = None
         self.skidpad: Skidpad | None = None
-        self._accel_start: np.ndarray | None = None  # acceleration: the start line once found
+        self.straight: Straight | None = None  # acceleration: the rule book's straight once its start is seen
         self.on(keys.STATE, self._on_state)
         self.on(keys.SLAM_POSE, self._on_pose)
         self.on(keys.SLAM_MAP, self._on_map)
@@ -103,7 +103,9 @@ class PlannerCore(ServiceCore):
         if pose is None:
             return ()
         skidpad = self.settings.mission == "skidpad"
-        if not skidpad:
+        if self.straight is not None:
+            self._count_straight(pose)
+        elif not skidpad:
             self._count_laps(pose)
         if self._next_plan is not None and stamp < self._next_plan:
             return ()
@@ -136,6 +138,17 @@ class PlannerCore(ServiceCore):
                 self.finish_xy = near
         self._near_line = near is not None
 
+    def _count_straight(self, pose: np.ndarray) -> None:
+        """Acceleration: the start and finish lines are where the rule book puts them on the fitted straight,
+        crossed when the car passes them (at 33 m/s the finish line's cones reach the 1 Hz map too late to be
+        counted as a timing line; missing it, the car would never finish)."""
+        st = self.straight
+        assert st is not None
+        along = float(st.along(np.asarray(pose[:2], float)[None, :])[0])
+        self.crossings = max(self.crossings, int(along > 0.0) + int(along > LENGTH_M))
+        if self.crossings >= self.settings.crossings_needed and self.finish_xy is None:
+            self.finish_xy = np.array([st.x, st.y]) + LENGTH_M * st.direction
+
     def plan(self, pose: np.ndarray, vx: float) -> tuple[np.ndarray, np.ndarray] | None:
         """The path from the car at `pose` through the cones known, and its speed profile."""
         x, y, yaw = (float(v) for v in pose)
@@ -155,10 +168,11 @@ class PlannerCore(ServiceCore):
         """Acceleration: the rule book's straight (acceleration.py) from the start line along the lane's cones,
         to `acceleration_stop_m` past the finish line; the midline until the start line is seen."""
         car = np.asarray(pose[:2], float)
-        st = fit_straight(*self.cones, car, float(pose[2]), self._accel_start)
+        old = self.straight
+        st = fit_straight(*self.cones, car, float(pose[2]), None if old is None else np.array([old.x, old.y]))
         if st is None:
             return self.plan(pose, vx)
-        self._accel_start = np.array([st.x, st.y])
+        self.straight = st
         s = self.settings
         path = st.path(car, s.acceleration_stop_m, blocked_at(st, self.cones[0]))
         if len(path) < 2:

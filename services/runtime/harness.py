@@ -24,12 +24,13 @@ def drive(
     core: ServiceCore,
     records: Iterable[Record],
     on_output: Callable[[str, object], None] | None = None,
-    on_handled: Callable[[Sequence[Output], float], None] | None = None,
+    on_handled: Callable[[Sequence[Output], float, float], None] | None = None,
 ) -> Iterator[Record]:
     """Feed the core; yield its outputs as Records (payload encoded). A core's exception is counted as the live
-    node counts it (`ServiceCore.handle_safely`). `on_handled(outputs, seconds)` sees each handle's outputs and
-    its duration (the pipeline's update times). A core with `tick_period_ns` (the control) is ticked as its node
-    ticks it, every period from the first input's stamp, each tick before the inputs stamped after it."""
+    node counts it (`ServiceCore.handle_safely`). `on_handled(outputs, wall_s, cpu_s)` sees each handle's
+    outputs, its duration and its CPU time (this thread's; the pipeline's update times). A core with
+    `tick_period_ns` (the control) is ticked as its node ticks it, every period from the first input's stamp,
+    each tick before the inputs stamped after it."""
     seq = SeqStamper()
 
     def emit(outputs: Iterable[Output], log_time: int) -> Iterator[Record]:
@@ -55,9 +56,9 @@ def drive(
             continue
         core.counts["received"] += 1
         last_log = rec.log_time
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         outputs = core.handle_safely(rec.key, msg)
         if on_handled is not None:
-            on_handled(outputs, time.perf_counter() - t0)
+            on_handled(outputs, time.perf_counter() - t0, time.thread_time() - c0)
         yield from emit(outputs, rec.log_time)
     yield from emit(core.close(), last_log)

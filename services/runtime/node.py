@@ -23,6 +23,7 @@ behind skips the missed ticks (counted ``ticks_skipped``) rather than bursting: 
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import signal
 import threading
@@ -96,6 +97,9 @@ class Node:
         self._in = RateMeter()
         self._out = RateMeter()
         self._lat = LatencyWindow()
+        # the CPU time (this thread's) of each handle that had outputs: the core's own cost, as the offline
+        # pipeline measures it, unaffected by the queue or by other processes on the cores (health details)
+        self._cpu = LatencyWindow()
         # a core is not thread-safe: the health thread reads its counts and details under this, between handles
         # (the estimator's details() runs its pending fusion work, which must not race the worker's)
         self._core_lock = threading.Lock()
@@ -182,7 +186,10 @@ class Node:
                     self.core.counts["late"] += 1
                 self._last_stamp[key] = max(msg.header.stamp, last or 0)
             with self._core_lock:
+                c0 = time.thread_time_ns()
                 outputs = self.core.handle_safely(key, msg)
+                if outputs:
+                    self._cpu.add((time.thread_time_ns() - c0) / 1e9)
             self._emit_outputs(outputs, t_recv)
 
     def _run_tick(self, now_ns: int, t_queued: int) -> None:
@@ -234,6 +241,9 @@ class Node:
         counts["seq_restarts"] = self._gaps.restarts  # publishers that restarted (not a problem in itself)
         scale = self._rate_scale()
         details = {**core_details, **self.clock.details()}
+        cpu50, cpu99 = self._cpu.percentiles_ms()
+        if math.isfinite(cpu50):
+            details["handle_cpu.p50_ms"], details["handle_cpu.p99_ms"] = round(cpu50, 4), round(cpu99, 4)
         if self.clock.name != "wall":
             details["sim_time.real_time_factor"] = round(1.0 / scale, 4)  # simulated s per wall s, ~2 s
         return make_health(

@@ -34,7 +34,7 @@ def assert_live_equals_offline(report: dict) -> None:
     key figures present on both sides and within it."""
     comp = report["comparison"]
     figs = comp["figures"]
-    # update times are measured differently live (receive -> publish) and offline (the core's handle)
+    # the SLAM core's CPU time per scan: a measure, not a contract (two processes on a 2-core machine: caches)
     worse = [n for n in comp["worse"] if not n.startswith("slam.update")]
     assert worse == [], {n: figs[n] for n in worse}
     for name in ("estimator.position_rmse_m", "estimator.yaw_rate_rmse_dps", "lidar.precision",

@@ -24,10 +24,10 @@ RECOVERY_SIM_S = 1.5  # every output key back within this many simulated seconds
 RECOVERY_WALL_S = 8.0  # and wall seconds, on a loaded 2-core machine (about 0.4-2.5 s measured)
 # figures a restart costs: the estimator carries its filter over (state and snapshot) but the outage's gap is
 # inflated (velocity, heading) and its IMU samples are lost; SLAM carries its map over, its map figure is a few mm
-# and moves by more than the tolerance from run to run; update times are measured differently live and offline
+# and moves by more than the tolerance from run to run; a restarted SLAM core's CPU time per scan is a fresh process's
 RESTART_COSTS = ("estimator.position_rmse_m", "estimator.vx_rmse_mps", "estimator.vy_rmse_mps",
-                 "estimator.heading_rmse_deg", "estimator.nees_mean", "slam.map_rmse_m", "slam.update_p50_ms",
-                 "slam.update_p99_ms")
+                 "estimator.heading_rmse_deg", "estimator.nees_mean", "slam.map_rmse_m",
+                 "slam.update_cpu_p50_ms", "slam.update_cpu_p99_ms")
 SLAM_UNREGISTERED_COSTS = ("slam.landmarks_false", "slam.pose_rmse_m", "slam.landmarks_missed")
 
 

@@ -91,3 +91,18 @@ def test_a_cone_across_the_exit_lane_ends_the_path_before_it(layout) -> None:
     path = st.path(car, 70.0, at)
     assert float(st.along(path[-1:])[0]) == pytest.approx(LENGTH_M + 28.0, abs=0.05)
     assert blocked_at(st, xy) > LENGTH_M + 100.0  # the built-in layout: its 100 m lane closes at its end
+
+
+def test_the_finish_is_counted_on_the_straight_not_from_the_map(layout) -> None:
+    """The start and finish crossings come from the fitted straight: the finish line's cones need not be in the
+    map (at 33 m/s they reach the 1 Hz map after the car passed: no FINISHED, the live run ended in EMERGENCY)."""
+    xy, colour, car = layout
+    core = PlannerCore(PlannerSettings(mission="acceleration"))
+    core.cones = _seen(xy, colour, car, 20.0)  # the start and the first 20 m only
+    core.plan_acceleration(np.array([*car, HEADING]), 0.0)
+    seen = []
+    for s in (-1.0, 0.5, 40.0, LENGTH_M + 0.5, LENGTH_M + 30.0):
+        p = _on_map(np.array([[s - 0.25, 0.0]]))[0]
+        core._count_straight(np.array([*p, HEADING]))
+        seen.append((core.crossings, core.finishing))
+    assert seen == [(0, False), (1, False), (1, False), (2, True), (2, True)]
