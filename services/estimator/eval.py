@@ -9,8 +9,8 @@ origin, each estimate is scored in the frame it was made in: the truth is carrie
 the stamp a new one first appears, compared in that one ("enu_refs" counts them).
 
 Truth is interpolated (linearly, heading unwrapped) at each estimate's stamp; estimates outside the truth's
-time span, before initialisation (NOT_INITIALISED and every input seen once, `_ready_ns`) or in the first
-`settle_s` after it are not scored, nor those
+time span, before initialisation (NOT_INITIALISED) or in the first `settle_s` after it, or before 0.5 s after
+every input has been seen once (`_ready_ns`), are not scored, nor those
 inside `exclude` (the report's outage windows, services/pipeline/outages.py).
 Figures per track: RMSE and max of position (m), heading (deg), v_x, v_y (m/s), yaw rate (deg/s), and the
 mean NEES over the 6 states where a covariance exists (a consistent filter gives about 6). With the smoother, the
@@ -227,20 +227,27 @@ def run_core(core: EstimatorCore, records: list[Record], cache: dict[int, object
     return out
 
 
-READY_WAIT_S = 10.0  # scoring starts settle_s after every input has been seen, or this long after initialisation
+# scoring starts settle_s after initialisation and READY_SETTLE_NS after every input has been seen (at most
+# READY_WAIT_S after initialisation), whichever is later
+READY_WAIT_S = 10.0
+READY_SETTLE_NS = 500_000_000
 
 
 def _ready_ns(states: list[VehicleState], initialised_ns: int) -> int:
-    """The first stamp at which the estimator had every input (no timeout flag), at most READY_WAIT_S after its
-    initialisation: before that it is still starting (in the simulator the CAN streams begin only once the
-    gateway's clock has synced, ~2 s in; until then v_x is the IMU's alone, metres per second off at standstill,
-    and the first wheel sample, arriving a few ms after its stamp, leaves a live-only transient of a few states)."""
+    """The first stamp at which the estimator had every input the run has (no timeout flag of an input that is
+    ever present), at most READY_WAIT_S after its initialisation: before that it is still starting (in the
+    simulator the CAN streams begin only once the gateway's clock has synced, ~2 s in; until then v_x is the
+    IMU's alone, metres per second off at standstill, and the first wheel sample, arriving a few ms after its
+    stamp, leaves a live-only transient of a few states)."""
     timeouts = 0
     for flag in TIMEOUT_FLAGS.values():
         timeouts |= int(flag)
+    seen = 0  # the inputs this run has at all (a recording without the dual-antenna heading never clears it)
+    for m in states:
+        seen |= ~m.flags & timeouts
     limit = initialised_ns + int(READY_WAIT_S * 1e9)
-    ready = min((m.header.stamp for m in states
-                 if not m.flags & (StateFlags.NOT_INITIALISED | timeouts) and m.header.stamp >= initialised_ns),
+    starting = StateFlags.NOT_INITIALISED | seen
+    ready = min((m.header.stamp for m in states if not m.flags & starting and m.header.stamp >= initialised_ns),
                 default=limit)
     return min(ready, limit)
 
@@ -286,7 +293,7 @@ def evaluate(records: Iterable[Record], core: EstimatorCore | None = None, confi
     est = state_track(states)
     if not len(est):
         raise EvalError("no initialised estimate in the recording")
-    settle_from = int(_ready_ns(states, int(est.stamps[0])) + settle_s * 1e9)
+    settle_from = max(int(est.stamps[0] + settle_s * 1e9), _ready_ns(states, int(est.stamps[0])) + READY_SETTLE_NS)
     report: dict = {"source": source, "settle_s": settle_s,
                     "span_s": round(float(truth.stamps[-1] - truth.stamps[0]) / 1e9, 3),
                     "frames": "converted" if _frames((msgs["enu_ref"] or [None])[0], origin) else "assumed equal",
@@ -373,8 +380,8 @@ def format_table(report: dict) -> str:
     refs = report.get("enu_refs", 1)
     lines.append(f"(source: {report['source']}, frames {report['frames']}"
                  + (f" ({refs} ENU origins, each estimate scored in its own)" if refs > 1 else "")
-                 + f", first {report['settle_s']} s after initialisation (every input seen) not scored, span "
-                   f"{report['span_s']} s)")
+                 + f", first {report['settle_s']} s after initialisation and 0.5 s after every input's first "
+                   f"not scored, span {report['span_s']} s)")
     return "\n".join(lines)
 
 

@@ -50,9 +50,10 @@ def test_the_estimator_is_not_slowed_by_the_laptop(runs) -> None:
 def test_the_laptop_gets_fresh_downsampled_state_after_a_stall_and_a_disconnect(runs) -> None:
     (lap,) = runs[1]["laptops"]
     assert lap["link"]["resets"] >= 1 and lap["link"]["connections"] >= 2  # it was cut off and came back
-    # 200 Hz on the car, downsampled to <= 50 Hz towards the laptop; what flows below that is what a loaded car
-    # produced and the 2 MB/s link carried (40-50 Hz quiet, 11.9 Hz once with the machine under 4x load)
-    assert lap["state_hz_flowing"] is not None and 5.0 < lap["state_hz_flowing"] <= 55.0
+    # 200 Hz on the car, downsampled to 50 Hz towards the laptop; what flows below that is what a loaded car
+    # produced and the 2 MB/s link carried (40-50 Hz quiet, 11.9 Hz once with the machine under 4x load); above it
+    # the router's downsampler lets a few through over the 2 s counted (56.1 Hz once in CI): far from the 200
+    assert lap["state_hz_flowing"] is not None and 5.0 < lap["state_hz_flowing"] <= 60.0
     # fresh again after the 5 s stall: 2.2 s on a quiet machine (also at 9fa9645, where this test was written) and
     # 3.7 s once in a loaded CI run; bounded by what the link's buffers and the router's laptop queue can hold, so
     # a laptop stuck on a backlog still fails (the 0.55-0.75 s of docs/benchmarks.md 2026-12-17: see the #19 note)

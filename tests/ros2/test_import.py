@@ -87,8 +87,10 @@ def test_process_and_eval_run_on_the_import(round_trip, tmp_path, capsys):
     capsys.readouterr()
     assert main(["eval", str(path), "--no-smoother", "--quiet", "--json", str(tmp_path / "r.json")]) == 0
     report = json.loads((tmp_path / "r.json").read_text())
-    est = report["estimator"]  # scored against the imported truth (3 s without the dual-antenna heading: poor)
-    assert est["samples"] > 200 and math.isfinite(est["position_rmse_m"]) and est["position_rmse_m"] > 0.0
+    # scored against the imported truth (3 s without the dual-antenna heading: poor); the scoring starts 0.5 s
+    # after every input's first sample, the CAN streams' at ~2 s once the gateway's clock synced: ~100 states
+    est = report["estimator"]
+    assert est["samples"] >= 80 and math.isfinite(est["position_rmse_m"]) and est["position_rmse_m"] > 0.0
     assert est["messages"]["imu"]["received"] == len(_msgs(back, keys.IMU))
     assert est["messages"]["correvit"]["received"] == len(_msgs(back, keys.CORREVIT))
 
