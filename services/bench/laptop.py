@@ -404,16 +404,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print the results as JSON only")
     args = ap.parse_args(argv)
     base = Scenario()
-    cut_at = base.stall_at_s + base.stall_s + 5.0  # the stall's own recovery, measured before the link is cut
-    if args.seconds < cut_at + base.down_s + 4.0:
-        ap.error(f"--seconds: at least {cut_at + base.down_s + 4.0:g} (a 5 s stall from 4 s, the link cut at "
-                 f"{cut_at:g} s for 1 s, then 4 s to see the laptops fresh again)")
+    shortest = base.disconnect_at_s + base.down_s + 4.0
+    if args.seconds < shortest:
+        ap.error(f"--seconds: at least {shortest:g} (a 5 s stall from 4 s, the link cut at "
+                 f"{base.disconnect_at_s:g} s for 1 s, then 4 s to see the laptops fresh again)")
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # unwind: the router and the laptops stop too
     runs = []
     for i in range(args.repeat):
         for n in args.laptops:
-            runs.append(run_scenario(Scenario(laptops=n, seconds=args.seconds, laptop_qos=not args.no_laptop_qos,
-                                              disconnect_at_s=cut_at)))
+            runs.append(run_scenario(Scenario(laptops=n, seconds=args.seconds, laptop_qos=not args.no_laptop_qos)))
             car = runs[-1]["car"]
             print(f"run {i + 1}/{args.repeat}, {n} laptops: p99 {car['latency_p99_ms']} ms, lost "
                   f"{car['recording_lost']}, {json.dumps(runs[-1]['laptops'])}", file=sys.stderr, flush=True)

@@ -20,7 +20,9 @@ themselves predict; the target is heading RMSE <= 1.1 x smoother heading RMSE x 
 
 from __future__ import annotations
 
+import functools
 import math
+import operator
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -231,6 +233,7 @@ def run_core(core: EstimatorCore, records: list[Record], cache: dict[int, object
 # READY_WAIT_S after initialisation), whichever is later
 READY_WAIT_S = 10.0
 READY_SETTLE_NS = 500_000_000
+TIMEOUTS = functools.reduce(operator.or_, (int(f) for f in TIMEOUT_FLAGS.values()))
 
 
 def _ready_ns(states: list[VehicleState], initialised_ns: int) -> int:
@@ -239,12 +242,9 @@ def _ready_ns(states: list[VehicleState], initialised_ns: int) -> int:
     simulator the CAN streams begin only once the gateway's clock has synced, ~2 s in; until then v_x is the
     IMU's alone, metres per second off at standstill, and the first wheel sample, arriving a few ms after its
     stamp, leaves a live-only transient of a few states)."""
-    timeouts = 0
-    for flag in TIMEOUT_FLAGS.values():
-        timeouts |= int(flag)
     seen = 0  # the inputs this run has at all (a recording without the dual-antenna heading never clears it)
     for m in states:
-        seen |= ~m.flags & timeouts
+        seen |= ~m.flags & TIMEOUTS
     limit = initialised_ns + int(READY_WAIT_S * 1e9)
     starting = StateFlags.NOT_INITIALISED | seen
     ready = min((m.header.stamp for m in states if not m.flags & starting and m.header.stamp >= initialised_ns),

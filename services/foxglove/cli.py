@@ -67,10 +67,7 @@ def cmd_live(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("foxglove")
     p.add_argument("--connect", help=f"Zenoh endpoint (default ${zsession.ENV_CONNECT} or {zsession.DEFAULT_ENDPOINT})")
-    p.add_argument("--user", help=f"Zenoh user (default ${zsession.ENV_USER})")
-    p.add_argument("--password", help=f"Zenoh password (default ${zsession.ENV_PASSWORD})")
-    p.add_argument("--tls-ca", metavar="CA.pem",
-                   help=f"for a tls/ endpoint: the CA certificate of the car's router (default ${zsession.ENV_TLS_CA})")
+    zsession.add_login_args(p)
     p.add_argument("--connect-timeout", type=float, default=zsession.CLI_TIMEOUT_S,
                    help=f"give up connecting after this many seconds (default {zsession.CLI_TIMEOUT_S:g})")
     p.add_argument("--host", default=DEFAULT_HOST,

@@ -56,9 +56,11 @@ def drive(
             continue
         core.counts["received"] += 1
         last_log = rec.log_time
-        t0, c0 = time.perf_counter(), time.thread_time()
-        outputs = core.handle_safely(rec.key, msg)
-        if on_handled is not None:
+        if on_handled is None:
+            outputs = core.handle_safely(rec.key, msg)
+        else:
+            t0, c0 = time.perf_counter(), time.thread_time()
+            outputs = core.handle_safely(rec.key, msg)
             on_handled(outputs, time.perf_counter() - t0, time.thread_time() - c0)
         yield from emit(outputs, rec.log_time)
     yield from emit(core.close(), last_log)

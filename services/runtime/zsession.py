@@ -6,6 +6,7 @@ set by `fsd up` for its children), the car config's [zenoh] section, or tcp/127.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import re
@@ -39,6 +40,14 @@ def endpoints(connect: str | Sequence[str] | None = None) -> list[str]:
     else:
         eps = [DEFAULT_ENDPOINT]
     return [e if "/" in e else f"tcp/{e}" for e in eps]
+
+
+def add_login_args(p: argparse.ArgumentParser) -> None:
+    """--user, --password, --tls-ca of a client verb (`fsd view`, `fsd foxglove`): make_config's defaults."""
+    p.add_argument("--user", help=f"Zenoh user (default ${ENV_USER})")
+    p.add_argument("--password", help=f"Zenoh password (default ${ENV_PASSWORD})")
+    p.add_argument("--tls-ca", metavar="CA.pem",
+                   help=f"for a tls/ endpoint: the CA certificate of the car's router (default ${ENV_TLS_CA})")
 
 
 def make_config(

@@ -79,25 +79,23 @@ def resolve_driver(driver: str | None, mission: str | None, no_lidar: bool, trac
     return "stack", mission
 
 
-def build_engine(args: argparse.Namespace):
+def build_engine(args: argparse.Namespace, track: Track):
     from services.runtime import carconfig
     from services.sim.engine import SimEngine
     from services.sim.faults import FaultPlan
 
     config = carconfig.load(args.config, carconfig.parse_set(args.set))
-    track = load_track(args.track, args.laps)
     faults = FaultPlan.parse(args.fault, args.seed)
     return SimEngine(config, track, seed=args.seed, lidar=not args.no_lidar, faults=faults)
 
 
-def build_stack_loop(args: argparse.Namespace, mission: str):
+def build_stack_loop(args: argparse.Namespace, track: Track, mission: str):
     """The stack drives: the product's planner and control, on the services' own perception."""
     from services.runtime import carconfig
     from services.sim.closed_loop import StackLoop
     from services.sim.faults import FaultPlan
 
     config = carconfig.load(args.config, carconfig.parse_set(args.set))
-    track = load_track(args.track, args.laps)
     return StackLoop(config, track, mission, track.laps, seed=args.seed, faults=FaultPlan.parse(args.fault, args.seed))
 
 
@@ -105,9 +103,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from services.recorder.mcap_io import McapSink
     from services.sim.engine import to_records
 
-    args.driver, mission = resolve_driver(args.driver, args.mission, args.no_lidar, load_track(args.track, args.laps))
-    loop = build_stack_loop(args, mission) if mission is not None else None
-    engine = loop.engine if loop is not None else build_engine(args)
+    track = load_track(args.track, args.laps)
+    args.driver, mission = resolve_driver(args.driver, args.mission, args.no_lidar, track)
+    loop = build_stack_loop(args, track, mission) if mission is not None else None
+    engine = loop.engine if loop is not None else build_engine(args, track)
     counts: Counter[str] = Counter()
     t0 = time.monotonic()
     next_report = t0 + 1.0

@@ -48,6 +48,7 @@ class TruthSample:
 # run ends there, not at the time limit
 OFF_COURSE_M = 10.0
 
+
 class Scenario:
     """Stepper for one run; `line`, `vehicle` and `driver` are exposed for inspection."""
 

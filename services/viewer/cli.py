@@ -101,10 +101,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("view")
     p.add_argument("recording", nargs="?", help="an MCAP recording to show instead of the live Zenoh keys")
     p.add_argument("--connect", help=f"Zenoh endpoint (default ${zsession.ENV_CONNECT} or {zsession.DEFAULT_ENDPOINT})")
-    p.add_argument("--user", help=f"Zenoh user (default ${zsession.ENV_USER})")
-    p.add_argument("--password", help=f"Zenoh password (default ${zsession.ENV_PASSWORD})")
-    p.add_argument("--tls-ca", metavar="CA.pem",
-                   help=f"for a tls/ endpoint: the CA certificate of the car's router (default ${zsession.ENV_TLS_CA})")
+    zsession.add_login_args(p)
     p.add_argument("--save", metavar="OUT.rrd", help="write the view to an .rrd file (alone: no viewer, headless)")
     p.add_argument("--web", action="store_true", help="serve rerun's web viewer on 127.0.0.1 and print its URL")
     p.add_argument("--spawn", action="store_true", help="also start the native viewer when --save or --web is given")

@@ -34,8 +34,7 @@ def car(endpoint: str, password: str) -> int:
 
 
 def laptop(endpoint: str, password: str, ca: str, n: int) -> int:
-    cfg = zsession.make_config("client", connect=[endpoint], user="laptop", password=password)
-    cfg.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(ca))
+    cfg = zsession.make_config("client", connect=[endpoint], user="laptop", password=password, tls_ca=ca)
     cfg.insert_json5("connect/timeout_ms", "10000")
     s = zenoh.open(cfg)
     sub = s.declare_subscriber(keys.STATE.key(), zenoh.handlers.FifoChannel(1024))
