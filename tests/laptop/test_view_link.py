@@ -17,31 +17,12 @@ import time
 from services.bench.link_model import LinkModel, LinkProfile
 from services.common.timebase import gps_to_unix_ns
 from tests.conftest import PY, ROOT, spawn, stop
+from tests.viewer.conftest import read_rrd
 
 PIT_LANE = LinkProfile(delay_s=0.05, jitter_s=0.02, rate_bps=2e6)
 STALL_S, DOWN_S = 3.0, 1.0
 FRESH_S = 1.0  # a state shown at most this long after it was published is the newest, not a backlog
 BACK_WITHIN_S = 3.0  # the issue's bound
-
-
-def _rows(path) -> dict[str, list[tuple[int, int, object]]]:
-    """Per entity: (timeline stamp [unix ns], log_time [unix ns], the row's text or None) from the .rrd."""
-    from rerun.chunk import RrdReader
-
-    out: dict[str, list[tuple[int, int, object]]] = {}
-    for chunk in RrdReader(path).stream():
-        rb = chunk.to_record_batch()
-        names = rb.schema.names
-        if "stamp" not in names or "log_time" not in names:
-            continue
-        text = next((n for n in names if n.endswith(":text")), None)
-        texts = rb.column(text).to_pylist() if text else [None] * rb.num_rows
-        rows = out.setdefault(chunk.entity_path, [])
-        for s, lt, tx in zip(rb.column("stamp"), rb.column("log_time"), texts, strict=True):
-            rows.append((int(s.value), int(lt.value), tx[0] if isinstance(tx, list) and tx else tx))
-    for rows in out.values():
-        rows.sort(key=lambda r: r[1])
-    return out
 
 
 def _fresh_after(shown: list[tuple[int, int]], t_ns: int) -> float | None:
@@ -93,9 +74,13 @@ def test_the_viewer_shows_the_newest_state_within_3_s_of_a_stall_and_of_the_link
     assert summary["rejected"] == 0 and summary["shown"] > 300
     assert link.stats.resets >= 1 and link.stats.connections >= 2  # the link was cut and the viewer came back
 
-    rows = _rows(out)
-    _assert_fresh([(stamp, at) for stamp, at, _ in rows["/world/car"]], stall_end, back)
-    said = [(lt, text) for _, lt, text in rows["/log/link"]]
+    ents = read_rrd(out)
+    car = ents["/world/car"]
+    _assert_fresh(sorted(zip(car.stamps, car.log_times, strict=True), key=lambda r: r[1]), stall_end, back)
+    link_log = ents["/log/link"]
+    texts = link_log.columns[next(k for k in link_log.columns if k.endswith(":text"))]
+    said = sorted((lt, text[0] if isinstance(text, list) and text else text)
+                  for lt, text in zip(link_log.log_times, texts, strict=True))
     stale = [lt for lt, text in said if str(text).startswith("stale")]
     live = [lt for lt, text in said if str(text).startswith("live again")]
     assert len(stale) >= 2 and len(live) >= 2, said  # once for the stall, once for the cut link

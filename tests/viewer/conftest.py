@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -147,6 +147,7 @@ def run(tmp_path_factory) -> Run:
 class Entity:
     stamps: list[int]  # unix ns on the `stamp` timeline (empty for static)
     columns: dict[str, list]  # component -> one value per row
+    log_times: list[int] = field(default_factory=list)  # rerun's log_time per row (unix ns): when it was logged
 
 
 def read_rrd(path: Path) -> dict[str, Entity]:
@@ -160,6 +161,8 @@ def read_rrd(path: Path) -> dict[str, Entity]:
         e = out.setdefault(chunk.entity_path, Entity([], {}))
         if "stamp" in names:
             e.stamps += [int(v.value) for v in rb.column("stamp")]
+            if "log_time" in names:
+                e.log_times += [int(v.value) for v in rb.column("log_time")]
         for n in names:
             if n.startswith("rerun.") or n in ("stamp", "log_time"):
                 continue
@@ -168,5 +171,6 @@ def read_rrd(path: Path) -> dict[str, Entity]:
         if e.stamps:
             order = np.argsort(e.stamps, kind="stable")
             e.stamps = [e.stamps[i] for i in order]
+            e.log_times = [e.log_times[i] for i in order] if len(e.log_times) == len(order) else e.log_times
             e.columns = {k: [v[i] for i in order] for k, v in e.columns.items()}
     return out
